@@ -1,0 +1,214 @@
+"""The continuous-time recurrent network of Arie et al. (2007), Sec. 2.2 (Eqs. 6-11)."""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["CTRNNCell"]
+
+
+def _affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return x @ w + b
+
+
+# One fused kernel per step for one network (addmm) or a stack of them (baddbmm).
+_AFFINE = {0: torch.addmm, 1: torch.baddbmm}
+
+
+class CTRNNCell(nn.Module):
+    """A Jordan-type CTRNN with leaky-integrator output and context units.
+
+    One step maps the external input ``I(t)`` and the internal state ``u(t)``
+    of the output and context units to ``u(t+1)``:
+
+    * hidden units ``H(t) = sigmoid(W_in I(t) + W_rec R(t) + b_H)`` (Eq. 6), where
+      ``R(t)`` are the recurrent inputs: the context activations
+      ``C(t) = sigmoid(u_C(t))`` and, for the output units named in ``feedback``,
+      the network's own previous outputs ``O(t) = sigmoid(u_O(t))`` (the paper's
+      Jordan loop that feeds ``V`` and ``U`` back as inputs);
+    * ``y(t) = sigmoid(W_out H(t) + b_y)`` for output and context units (Eq. 8);
+    * ``u(t+1) = (1 - dt/tau) u(t) + (psi dt/tau) (y(t) - 0.5)`` (Eq. 10);
+    * ``O(t+1) = sigmoid(u_O(t+1))``, ``C(t+1) = sigmoid(u_C(t+1))`` (Eq. 11).
+
+    The state ``u`` holds the output units first, then the context units, and is
+    zero (activation 0.5) at the start of every trial (Sec. 4).
+
+    Args:
+        input_size: number of external inputs (the paper's pendulum: 1, the angle).
+            Fed-back outputs come on top: the paper's three input units are one
+            external input plus ``feedback=(1, 2)`` (V and U).
+        hidden_size: hidden units (paper: 10).
+        context_size: context units (paper: 3).
+        output_size: output units (paper: 3, ``[theta_hat, V, U]``).
+
+    Keyword Args:
+        tau: time constant of the output and context units, a number or one
+            value per unit (``output_size + context_size``). Default 5 (Sec. 3).
+        learn_tau: if ``True``, ``tau`` is a parameter, kept positive by
+            learning ``log tau`` (the self-determined tau of the paper's Sec. 5).
+        psi: output gain ``psi`` of Eq. 9. Default 10 (SPEC: >= 6 is needed for
+            the outputs to span their range).
+        dt: integration step of Eq. 10 (paper: 1).
+        feedback: indices of the output units fed back as inputs (default none).
+
+    The parameters follow the ``x @ W`` layout (``W`` of shape ``[in, out]``) so
+    that a stack of learners' parameters (``[N, in, out]``, e.g. from
+    :meth:`tensordict.TensorDict.from_modules`) runs through the same code with
+    plain batched matmuls: see :meth:`scan`.
+
+    Examples:
+        >>> import torch
+        >>> cell = CTRNNCell(1, 10, 3, 3, feedback=(1, 2))
+        >>> x = torch.rand(4, 120, 1)                      # 4 trials of 120 steps
+        >>> out, ctx, u = cell.scan(x, torch.zeros(4, 6))
+        >>> out.shape, ctx.shape, u.shape
+        (torch.Size([4, 120, 3]), torch.Size([4, 120, 3]), torch.Size([4, 6]))
+    """
+
+    def __init__(
+        self,
+        input_size: int,
+        hidden_size: int,
+        context_size: int,
+        output_size: int,
+        *,
+        tau: float | Sequence[float] | torch.Tensor = 5.0,
+        learn_tau: bool = False,
+        psi: float = 10.0,
+        dt: float = 1.0,
+        feedback: Sequence[int] = (),
+    ) -> None:
+        super().__init__()
+        for name, size, low in (
+            ("input_size", input_size, 0),
+            ("hidden_size", hidden_size, 1),
+            ("context_size", context_size, 0),
+            ("output_size", output_size, 1),
+        ):
+            if not isinstance(size, int) or size < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {size!r}.")
+        feedback = tuple(int(i) for i in feedback)
+        if any(not 0 <= i < output_size for i in feedback) or len(set(feedback)) != len(feedback):
+            raise ValueError(
+                f"feedback must list distinct output indices in [0, {output_size}), got {feedback}."
+            )
+        if input_size + len(feedback) + context_size < 1:
+            raise ValueError("the hidden units need at least one input, feedback or context unit.")
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a positive number, got {dt!r}.")
+        if not (psi > 0 and math.isfinite(psi)):
+            raise ValueError(f"psi must be a positive number, got {psi!r}.")
+        self.input_size = input_size
+        self.hidden_size = hidden_size
+        self.context_size = context_size
+        self.output_size = output_size
+        self.feedback = feedback
+        self.dt = float(dt)
+        state_size = output_size + context_size
+        tau = torch.as_tensor(tau, dtype=torch.get_default_dtype()).flatten()
+        if tau.numel() == 1:
+            tau = tau.expand(state_size).clone()
+        if tau.numel() != state_size:
+            raise ValueError(
+                f"tau must be a number or have output_size + context_size = {state_size} values, "
+                f"got {tau.numel()}."
+            )
+        if not bool(torch.all(tau > 0)) or not bool(torch.all(torch.isfinite(tau))):
+            raise ValueError(f"tau must be positive and finite, got {tau.tolist()}.")
+        if learn_tau:
+            self.log_tau = nn.Parameter(tau.log())
+        else:
+            self.register_buffer("log_tau", tau.log())
+        self.register_buffer("psi", torch.full((state_size,), float(psi)))
+        # Recurrent inputs: the fed-back outputs, then every context unit.
+        rec_idx = list(feedback) + list(range(output_size, state_size))
+        contiguous = rec_idx == list(range(rec_idx[0], rec_idx[0] + len(rec_idx))) if rec_idx else True
+        self._rec = slice(rec_idx[0], rec_idx[-1] + 1) if rec_idx and contiguous else rec_idx
+
+        n_in = input_size + len(rec_idx)
+        bound_h = 1.0 / math.sqrt(n_in)
+        bound_o = 1.0 / math.sqrt(hidden_size)
+        self.w_in = nn.Parameter(torch.empty(input_size, hidden_size).uniform_(-bound_h, bound_h))
+        self.w_rec = nn.Parameter(torch.empty(len(rec_idx), hidden_size).uniform_(-bound_h, bound_h))
+        self.b_hidden = nn.Parameter(torch.empty(hidden_size).uniform_(-bound_h, bound_h))
+        self.w_out = nn.Parameter(torch.empty(hidden_size, state_size).uniform_(-bound_o, bound_o))
+        self.b_out = nn.Parameter(torch.empty(state_size).uniform_(-bound_o, bound_o))
+
+    @property
+    def state_size(self) -> int:
+        """Number of leaky units (outputs then context): the size of the state ``u``."""
+        return self.output_size + self.context_size
+
+    @property
+    def tau(self) -> torch.Tensor:
+        """The time constant of each output and context unit."""
+        return self.log_tau.exp()
+
+    def scan(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        is_init: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Runs the network over a sequence (time on dim ``-2`` of ``x``).
+
+        Args:
+            x: external inputs ``[*E, *B, T, input_size]``.
+            u: state entering the first step, ``[*E, *B, state_size]``.
+            is_init: optional ``[*E, *B, T, 1]`` booleans; where true, the state
+                entering that step is reset to zero (a new trial starts there).
+
+        ``*E`` are the ensemble dims of the parameters (none for one network;
+        ``[N]`` for ``N`` stacked learners) and ``*B`` any batch dims.
+
+        Returns:
+            ``(outputs, context, u_last)``: the activations ``O(t+1)`` of the
+            output units ``[*E, *B, T, output_size]`` and ``C(t+1)`` of the
+            context units ``[*E, *B, T, context_size]`` after each step, and the
+            state after the last step ``[*E, *B, state_size]``.
+        """
+        n_ens = self.w_in.dim() - 2
+        ens = x.shape[:n_ens]
+        batch = x.shape[n_ens:-2]
+        steps = x.shape[-2]
+        x = x.reshape(*ens, -1, x.shape[-1])  # [*E, B*T, in]
+        u = u.reshape(*ens, -1, u.shape[-1])  # [*E, B, S]
+        n_b = u.shape[-2]
+        # Eq. 6, the part that does not depend on the recurrence, for all steps at once.
+        drive = (x @ self.w_in + self.b_hidden.unsqueeze(-2)).reshape(*ens, n_b, steps, -1)
+        drive = drive.movedim(-2, 0).unbind(0)
+        if is_init is not None:
+            keep = (~is_init.reshape(*ens, n_b, steps)).to(u.dtype).movedim(-1, 0).unsqueeze(-1).unbind(0)
+        tau = self.log_tau.exp().unsqueeze(-2)
+        decay = 1.0 - self.dt / tau  # Eq. 10
+        gain = self.psi.unsqueeze(-2) * self.dt / tau
+        offset = -0.5 * gain
+        w_rec, w_out, b_out = self.w_rec, self.w_out, self.b_out.unsqueeze(-2)
+        rec = self._rec
+        affine = _AFFINE.get(n_ens, _affine)
+        states = []
+        for t in range(steps):
+            if is_init is not None:
+                u = u * keep[t]
+            hidden = torch.sigmoid(drive[t] + torch.sigmoid(u[..., rec]) @ w_rec)  # Eq. 6
+            y = torch.sigmoid(affine(b_out, hidden, w_out))  # Eq. 8
+            u = torch.addcmul(decay * u + offset, gain, y)  # Eq. 10
+            states.append(u)
+        act = torch.sigmoid(torch.stack(states, -2))  # Eq. 11, [*E, B, T, S]
+        act = act.reshape(*ens, *batch, steps, -1)
+        return act[..., : self.output_size], act[..., self.output_size :], u.reshape(*ens, *batch, -1)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step: ``x`` ``[*B, input_size]``, ``u`` ``[*B, state_size]`` -> ``(O(t+1), C(t+1), u(t+1))``."""
+        out, ctx, u = self.scan(x.unsqueeze(-2), u)
+        return out.squeeze(-2), ctx.squeeze(-2), u
+
+    def extra_repr(self) -> str:
+        return (
+            f"input_size={self.input_size}, hidden_size={self.hidden_size}, "
+            f"context_size={self.context_size}, output_size={self.output_size}, "
+            f"feedback={self.feedback}, learn_tau={isinstance(self.log_tau, nn.Parameter)}"
+        )
