@@ -1,4 +1,7 @@
 """The CTRNN of Sec. 2.2 as a torch module and as a TensorDict module."""
 from .cell import CTRNNCell
+from .ctrnn import CTRNNModule
+from .exploration import TrialOUNoise
+from .head import ActorCriticHead
 
-__all__ = ["CTRNNCell"]
+__all__ = ["ActorCriticHead", "CTRNNCell", "CTRNNModule", "TrialOUNoise"]

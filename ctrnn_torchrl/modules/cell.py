@@ -83,20 +83,18 @@ class CTRNNCell(nn.Module):
     ) -> None:
         super().__init__()
         for name, size, low in (
-            ("input_size", input_size, 0),
+            ("input_size", input_size, 1),
             ("hidden_size", hidden_size, 1),
             ("context_size", context_size, 0),
             ("output_size", output_size, 1),
         ):
-            if not isinstance(size, int) or size < low:
+            if not isinstance(size, int) or isinstance(size, bool) or size < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {size!r}.")
         feedback = tuple(int(i) for i in feedback)
         if any(not 0 <= i < output_size for i in feedback) or len(set(feedback)) != len(feedback):
             raise ValueError(
                 f"feedback must list distinct output indices in [0, {output_size}), got {feedback}."
             )
-        if input_size + len(feedback) + context_size < 1:
-            raise ValueError("the hidden units need at least one input, feedback or context unit.")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive number, got {dt!r}.")
         if not (psi > 0 and math.isfinite(psi)):
@@ -170,36 +168,66 @@ class CTRNNCell(nn.Module):
             context units ``[*E, *B, T, context_size]`` after each step, and the
             state after the last step ``[*E, *B, state_size]``.
         """
+        states = self.scan_states(x, u, is_init)
+        act = torch.sigmoid(states)  # Eq. 11
+        return act[..., : self.output_size], act[..., self.output_size :], states[..., -1, :]
+
+    def scan_states(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        is_init: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Like :meth:`scan`, but returns the state ``u(t+1)`` after every step, ``[*E, *B, T, state_size]``."""
         n_ens = self.w_in.dim() - 2
+        self._check_scan_inputs(x, u, is_init, n_ens)
         ens = x.shape[:n_ens]
         batch = x.shape[n_ens:-2]
         steps = x.shape[-2]
         x = x.reshape(*ens, -1, x.shape[-1])  # [*E, B*T, in]
         u = u.reshape(*ens, -1, u.shape[-1])  # [*E, B, S]
         n_b = u.shape[-2]
+        affine = _AFFINE.get(n_ens, _affine)
         # Eq. 6, the part that does not depend on the recurrence, for all steps at once.
-        drive = (x @ self.w_in + self.b_hidden.unsqueeze(-2)).reshape(*ens, n_b, steps, -1)
-        drive = drive.movedim(-2, 0).unbind(0)
+        drive = affine(self.b_hidden.unsqueeze(-2), x, self.w_in).reshape(*ens, n_b, steps, -1).unbind(-2)
         if is_init is not None:
-            keep = (~is_init.reshape(*ens, n_b, steps)).to(u.dtype).movedim(-1, 0).unsqueeze(-1).unbind(0)
-        tau = self.log_tau.exp().unsqueeze(-2)
-        decay = 1.0 - self.dt / tau  # Eq. 10
-        gain = self.psi.unsqueeze(-2) * self.dt / tau
+            reset = is_init.reshape(*ens, n_b, steps, 1).unbind(-2)
+        # Eq. 10 as u(t+1) = offset + decay * u(t) + gain * y(t).
+        rate = (-self.log_tau.unsqueeze(-2)).exp() * self.dt  # dt / tau
+        decay = 1.0 - rate
+        gain = rate * self.psi.unsqueeze(-2)
         offset = -0.5 * gain
         w_rec, w_out, b_out = self.w_rec, self.w_out, self.b_out.unsqueeze(-2)
         rec = self._rec
-        affine = _AFFINE.get(n_ens, _affine)
         states = []
         for t in range(steps):
             if is_init is not None:
-                u = u * keep[t]
-            hidden = torch.sigmoid(drive[t] + torch.sigmoid(u[..., rec]) @ w_rec)  # Eq. 6
+                u = u.masked_fill(reset[t], 0.0)
+            hidden = torch.sigmoid(affine(drive[t], torch.sigmoid(u[..., rec]), w_rec))  # Eq. 6
             y = torch.sigmoid(affine(b_out, hidden, w_out))  # Eq. 8
-            u = torch.addcmul(decay * u + offset, gain, y)  # Eq. 10
+            u = torch.addcmul(torch.addcmul(offset, decay, u), gain, y)  # Eq. 10
             states.append(u)
-        act = torch.sigmoid(torch.stack(states, -2))  # Eq. 11, [*E, B, T, S]
-        act = act.reshape(*ens, *batch, steps, -1)
-        return act[..., : self.output_size], act[..., self.output_size :], u.reshape(*ens, *batch, -1)
+        return torch.stack(states, -2).reshape(*ens, *batch, steps, -1)
+
+    def _check_scan_inputs(
+        self, x: torch.Tensor, u: torch.Tensor, is_init: torch.Tensor | None, n_ens: int
+    ) -> None:
+        if x.dim() < n_ens + 2 or x.shape[-1] != self.input_size:
+            raise ValueError(
+                f"CTRNNCell.scan expects inputs x of shape [*E, *B, T, input_size={self.input_size}] "
+                f"with {n_ens} ensemble dim(s), got {tuple(x.shape)}."
+            )
+        if u.shape != x.shape[:-2] + (self.state_size,):
+            raise ValueError(
+                f"CTRNNCell.scan expects the state u of shape [*E, *B, state_size] = "
+                f"{tuple(x.shape[:-2]) + (self.state_size,)} for inputs x of shape {tuple(x.shape)}, "
+                f"got {tuple(u.shape)}."
+            )
+        if is_init is not None and is_init.shape != x.shape[:-1] + (1,):
+            raise ValueError(
+                f"CTRNNCell.scan expects is_init of shape [*E, *B, T, 1] = {tuple(x.shape[:-1]) + (1,)}, "
+                f"got {tuple(is_init.shape)}."
+            )
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step: ``x`` ``[*B, input_size]``, ``u`` ``[*B, state_size]`` -> ``(O(t+1), C(t+1), u(t+1))``."""

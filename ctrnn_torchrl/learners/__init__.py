@@ -1,0 +1,5 @@
+"""The swing-up learner of Sec. 2.3-2.4 and 3, many at once."""
+from .batched import BatchedLearners
+from .config import PER_LEARNER, PRESETS, LearnerConfig
+
+__all__ = ["BatchedLearners", "LearnerConfig", "PER_LEARNER", "PRESETS"]

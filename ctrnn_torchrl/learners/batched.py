@@ -1,0 +1,235 @@
+"""Many independent swing-up learners trained together as one batched computation."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+
+from ..analysis.metrics import is_hold, trial_mask
+from ..data import ConsolidationReplayBuffer, apply_failure_penalty
+from ..envs import make_swingup_env
+from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
+from ..objectives import CTRNNActorCriticLoss
+from .config import PER_LEARNER, LearnerConfig
+
+__all__ = ["BatchedLearners"]
+
+# What a stored trial keeps: what the loss reads, plus the true state for the figures.
+TRIAL_KEYS = (
+    "observation",
+    "action",
+    "state_value",
+    "ctrnn_context",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "terminated"),
+    ("next", "truth", "theta"),
+    ("next", "truth", "theta_dot"),
+)
+
+
+class BatchedLearners:
+    """``N`` independent CTRNN actor-critic learners (Sec. 2.3-2.4) run as one computation.
+
+    Each learner has its own network weights, Adam state, consolidation
+    database, best total and noise stream; they share one batched pendulum
+    (``make_swingup_env(batch_size=N)``), one CTRNN module run over the stacked
+    weights (``TensorDict.from_modules`` + ``to_module``: plain batched
+    matmuls, no ``vmap``), and one loss pass. Learner ``k`` sees exactly what a
+    single learner with the same seed and settings would (up to float rounding).
+
+    Args:
+        seeds: one seed per learner (initial weights and noise stream).
+        config: the shared settings.
+        overrides: optional per-learner settings, one dict per learner, for the
+            plain-number fields in :data:`~ctrnn_torchrl.learners.config.PER_LEARNER`.
+
+    Examples:
+        >>> learners = BatchedLearners([0, 1], LearnerConfig(epochs=2))
+        >>> result = learners.run_trial()
+        >>> result["returns"].shape
+        torch.Size([2])
+    """
+
+    def __init__(
+        self,
+        seeds: Sequence[int],
+        config: LearnerConfig | None = None,
+        overrides: Sequence[dict] | None = None,
+    ) -> None:
+        config = config or LearnerConfig()
+        n = len(seeds)
+        if n < 1:
+            raise ValueError("need at least one seed.")
+        overrides = list(overrides) if overrides is not None else [{} for _ in seeds]
+        if len(overrides) != n:
+            raise ValueError(f"need one override dict per seed ({n}), got {len(overrides)}.")
+        for o in overrides:
+            bad = set(o) - set(PER_LEARNER)
+            if bad:
+                raise ValueError(f"only {PER_LEARNER} may differ per learner, got {sorted(bad)}.")
+        self.seeds = [int(s) for s in seeds]
+        self.config = config
+        self.configs = [config.replace(**o) for o in overrides]
+        self.n = n
+        self.trial = 0
+
+        def per(name):
+            return torch.tensor([getattr(c, name) for c in self.configs], dtype=torch.float32)
+
+        obs_size = 2 if config.full_observation else 1
+        modules = []
+        for seed, cfg in zip(self.seeds, self.configs):
+            torch.manual_seed(seed)
+            modules.append(self._make_module(cfg, obs_size))
+        self.params = TensorDict.from_modules(*[m.cell for m in modules], as_module=True)
+        self.module = modules[0]
+        self.policy = TensorDictSequential(
+            self.module,
+            ActorCriticHead(),
+            TrialOUNoise(config.max_steps, (n,), correlation_steps=config.noise_correlation),
+        )
+        self.noise = self.policy[-1]
+        self.env = make_swingup_env(
+            batch_size=n, full_observation=config.full_observation, max_steps=config.max_steps,
+            integrator=config.integrator,
+        )
+        self.env.append_transform(self.module.make_tensordict_primer())
+        self.loss = CTRNNActorCriticLoss(
+            self.module,
+            phi=per("phi"),
+            tau_value=per("tau_value"),
+            prediction_coeff=config.prediction_coeff,
+            value_coeff=config.value_coeff,
+            action_coeff=config.action_coeff,
+            recompute_targets=config.recompute_targets,
+            ensemble_params=self.params,
+        )
+        self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
+        self.buffers = [
+            ConsolidationReplayBuffer(
+                capacity=config.capacity, ratio=config.threshold_ratio, window=config.threshold_window,
+                max_steps=config.max_steps,
+            )
+            for _ in range(n)
+        ]
+        # Noise streams apart from the weight initialisation, one per learner.
+        self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
+        self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
+
+    @staticmethod
+    def _make_module(cfg: LearnerConfig, obs_size: int) -> CTRNNModule:
+        psi = cfg.psi
+        return CTRNNModule(
+            obs_size, cfg.hidden_size, cfg.context_size, 2 + obs_size, tau=cfg.tau, learn_tau=cfg.learn_tau,
+            psi=psi, feedback=(obs_size, obs_size + 1),
+        )
+
+    def sigma(self, trial: int) -> torch.Tensor:
+        """Each learner's exploration std (output units) at ``trial``."""
+        frac = min(trial / self.config.sigma_decay_trials, 1.0)
+        return self.sigma_start + frac * (self.sigma_end - self.sigma_start)
+
+    @torch.no_grad()
+    def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
+        """One trial of every learner, noise std ``sigma`` (output units); adds the ``"mask"`` key."""
+        self.noise.resample(torch.as_tensor(sigma) * 4.0, self.generators)  # output units -> N·m
+        with self.params.to_module(self.module.cell):
+            rollout = self.env.rollout(self.config.max_steps, self.policy, break_when_any_done=False)
+        rollout = rollout.select(*TRIAL_KEYS)
+        rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
+        return apply_failure_penalty(rollout)
+
+    def _training_batch(self) -> TensorDictBase:
+        cfg = self.config
+        k = cfg.train_trials
+        parts = []
+        for buf in self.buffers:
+            parts.append(buf.best(k) if cfg.train_on == "best" else buf.all_trials()[-k:])
+        width = max(p.shape[0] for p in parts)
+        padded = []
+        for p in parts:
+            p = p.select(*self.loss_keys)
+            if p.shape[0] < width:
+                pad = p[:1].expand(width - p.shape[0], p.shape[1]).clone()
+                pad.set("mask", torch.zeros_like(pad.get("mask")))
+                p = torch.cat([p, pad], 0)
+            padded.append(p)
+        return torch.stack(padded, 0)
+
+    loss_keys = ("observation", ("next", "observation"), "action", ("next", "reward"), "mask", "state_value")
+
+    def train(self) -> dict:
+        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials."""
+        batch = self._training_batch()
+        for _ in range(self.config.epochs):
+            out = self.loss(batch)
+            total = out["loss_prediction"] + out["loss_value"] + out["loss_action"]
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
+        return {k: float(v.detach()) for k, v in out.items()}
+
+    def run_trial(self) -> dict:
+        """Collect -> penalise -> offer to the databases -> train, for every learner."""
+        t0 = time.perf_counter()
+        rollout = self.collect(self.sigma(self.trial))
+        stored = torch.zeros(self.n, dtype=torch.bool)
+        for k, buf in enumerate(self.buffers):
+            buf.extend(rollout[k : k + 1])
+            stored[k] = bool(buf.last_stored.any())
+        t1 = time.perf_counter()
+        losses = self.train()
+        t2 = time.perf_counter()
+        self.trial += 1
+        reward = rollout.get(("next", "reward")).squeeze(-1)
+        mask = rollout.get("mask")
+        returns = (reward * mask).sum(-1)
+        holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
+        return {
+            "returns": returns, "stored": stored, "holds": holds, "rollout": rollout, "losses": losses,
+            "collect_s": t1 - t0, "train_s": t2 - t1,
+        }
+
+    @torch.no_grad()
+    def evaluate(self) -> TensorDictBase:
+        """A noise-free trial of every learner's current network (no learning)."""
+        state = [g.get_state() for g in self.generators]
+        rollout = self.collect(0.0)
+        for g, s in zip(self.generators, state):
+            g.set_state(s)
+        return rollout
+
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs: weights, Adam state, databases, noise streams, trial count."""
+        return {
+            "trial": self.trial,
+            "params": self.params.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "buffers": [b.state_dict() for b in self.buffers],
+            "generators": [g.get_state() for g in self.generators],
+            "seeds": self.seeds,
+            "config": dataclasses.asdict(self.config),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["seeds"] != self.seeds:
+            raise ValueError(f"checkpoint is of seeds {state['seeds']}, not {self.seeds}.")
+        self.trial = state["trial"]
+        self.params.load_state_dict(state["params"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        for b, s in zip(self.buffers, state["buffers"]):
+            b.load_state_dict(s)
+        for g, s in zip(self.generators, state["generators"]):
+            g.set_state(s)
+
+    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
+        """Writes a checkpoint atomically (a kill during the write leaves the previous one)."""
+        tmp = f"{path}.tmp"
+        torch.save({"learners": self.state_dict(), **(extra or {})}, tmp)
+        os.replace(tmp, path)

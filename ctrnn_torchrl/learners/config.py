@@ -1,0 +1,91 @@
+"""The settings of one learner, and the named presets (SPEC §2 readings)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+__all__ = ["LearnerConfig", "PRESETS", "PER_LEARNER"]
+
+
+@dataclass
+class LearnerConfig:
+    """Every knob of the swing-up learner; the paper leaves most unstated (SPEC §2).
+
+    Network (Sec. 2.2, 3): ``hidden_size``, ``context_size``, ``tau``, ``psi``,
+    ``learn_tau``. TD and actor (Eqs. 5, 12, 13): ``tau_value``, ``phi``,
+    ``recompute_targets`` and the loss coefficients. Exploration: OU noise on
+    the action output with std decaying linearly from ``sigma_start`` to
+    ``sigma_end`` over ``sigma_decay_trials`` trials, in output units (``[0, 1]``
+    spans the torque range). Database (Sec. 2.4): a trial is stored if its total
+    exceeds ``threshold_ratio`` x the best total of past trials, all of them
+    (``threshold_window=None``, the paper) or the last ``threshold_window``.
+    Training (Sec. 2.3): ``epochs`` Adam steps per trial at ``lr`` on the
+    ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals
+    or the most ``"recent"`` (all of them while there are fewer).
+    """
+
+    hidden_size: int = 10
+    context_size: int = 3
+    tau: float = 5.0
+    psi: float = 10.0
+    learn_tau: bool = False
+    tau_value: float = 10.0
+    phi: float = 50.0
+    recompute_targets: bool = True
+    prediction_coeff: float = 1.0
+    value_coeff: float = 1.0
+    action_coeff: float = 3.0
+    sigma_start: float = 0.2
+    sigma_end: float = 0.05
+    sigma_decay_trials: int = 800
+    noise_correlation: float = 5.0
+    threshold_ratio: float = 0.8
+    threshold_window: int | None = 100
+    epochs: int = 30
+    lr: float = 1e-2
+    train_trials: int = 10
+    train_on: str = "best"
+    capacity: int = 5000
+    full_observation: bool = False
+    max_steps: int = 120
+    integrator: str = "rk4"
+
+    def __post_init__(self) -> None:
+        if self.train_on not in ("best", "recent"):
+            raise ValueError(f"train_on must be 'best' or 'recent', got {self.train_on!r}.")
+        for name in ("hidden_size", "epochs", "train_trials", "max_steps", "capacity", "sigma_decay_trials"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.context_size < 0:
+            raise ValueError(f"context_size must be >= 0, got {self.context_size}.")
+        for name in ("tau", "psi", "tau_value", "phi", "lr", "noise_correlation"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
+        if not 0 < self.threshold_ratio <= 1:
+            raise ValueError(f"threshold_ratio must lie in (0, 1], got {self.threshold_ratio}.")
+
+    def replace(self, **changes) -> "LearnerConfig":
+        """A copy with ``changes`` applied (unknown names raise)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ValueError(f"unknown LearnerConfig fields: {sorted(unknown)}.")
+        return dataclasses.replace(self, **changes)
+
+
+# Settings that are plain numbers and may differ between the learners of one batch.
+PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "psi")
+
+PRESETS: dict[str, LearnerConfig] = {
+    # Every reading as close to the paper as it allows: the all-time 80% rule,
+    # one noise level, equal loss weights, training on all stored trials.
+    "paper": LearnerConfig(
+        threshold_window=None,
+        sigma_start=0.1,
+        sigma_end=0.1,
+        action_coeff=1.0,
+        train_on="recent",
+        train_trials=64,
+    ),
+    # The best settings found (see README and the reproduction notes).
+    "default": LearnerConfig(),
+}

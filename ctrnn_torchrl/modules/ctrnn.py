@@ -1,0 +1,303 @@
+"""The CTRNN of Arie et al. (2007), Sec. 2.2, as a TorchRL recurrent TensorDict module."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase, unravel_key_list
+from tensordict.nn import dispatch, TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data.tensor_specs import Unbounded
+from torchrl.modules import recurrent_mode
+
+from .cell import CTRNNCell
+
+__all__ = ["CTRNNModule"]
+
+# The cell arguments at their defaults: with ``cell=...`` any other value is an error.
+_CELL_DEFAULTS = {"tau": 5.0, "learn_tau": False, "psi": 10.0, "feedback": ()}
+
+
+class CTRNNModule(TensorDictModuleBase):
+    """A TensorDict module around :class:`~ctrnn_torchrl.modules.CTRNNCell`, in the manner of :class:`~torchrl.modules.GRUModule`.
+
+    The module reads the external input ``I(t)``, the state ``u(t)`` of the
+    output and context units (Eqs. 9-10) and the ``"is_init"`` marker of
+    :class:`~torchrl.envs.InitTracker`; it writes the output activations
+    ``O(t+1)``, the context activations ``C(t+1)`` (Eq. 11) and, under
+    ``"next"``, the state ``u(t+1)``. Where ``is_init`` is true, the state is
+    reset to zero (activation 0.5) before the step, as at the start of every
+    trial in the paper (Sec. 4). Resets are tensor ops, so the module runs under
+    :func:`torch.vmap`.
+
+    After construction the module is *not* in recurrent mode: it runs one step
+    on a tensordict of any batch shape. In recurrent mode (the
+    :class:`~torchrl.modules.set_recurrent_mode` context manager, or
+    ``default_recurrent_mode=True``) the last batch dim of the tensordict is
+    time and one call runs the whole sequence (the BPTT training path). The
+    state entering the sequence is the recurrent state at its first step
+    (zero if ``is_init`` is set there, or if the key is absent); a reset
+    inside the sequence restarts the state at that step. Unlike
+    :class:`~torchrl.modules.GRUModule`, which writes the hidden state only at
+    the end of each trajectory, ``("next", recurrent_state)`` holds ``u(t+1)``
+    at every step, so both modes write the same values.
+
+    Stacked parameters of ``N`` networks (``TensorDict.from_modules(...)``,
+    applied with ``params.to_module(module)``) run as an ensemble when the
+    tensordict has the learner dim first: see :meth:`CTRNNCell.scan`.
+
+    Args:
+        input_size: number of external inputs (the paper: 1, the angle).
+        hidden_size: hidden units (paper: 10).
+        context_size: context units (paper: 3; 0 for a no-context ablation).
+        output_size: output units (paper: 3, ``[theta_hat, V, U]``).
+
+    Keyword Args:
+        tau: time constant(s) of the output and context units (default 5).
+        learn_tau: learn ``tau`` (kept positive through ``log tau``).
+        psi: output gain of Eq. 9 (default 10).
+        feedback: output units fed back as inputs (paper: ``(1, 2)``, V and U).
+        in_key: the input key. Defaults to ``"observation"``.
+        out_key: the key of the output activations ``O(t+1)``, shape
+            ``batch + (output_size,)``. Defaults to ``"ctrnn_output"``.
+        context_key: the key of the context activations ``C(t+1)``, shape
+            ``batch + (context_size,)``; ``None`` to not write them. Defaults to
+            ``"ctrnn_context"``.
+        recurrent_state: the key of the state ``u``, shape
+            ``batch + (output_size + context_size,)``, read at the root and
+            written under ``"next"``. Defaults to ``"recurrent_state_ctrnn"``.
+        in_keys: ``[input, recurrent_state]`` (``"is_init"`` is appended),
+            instead of ``in_key`` and ``recurrent_state``.
+        out_keys: ``[output, ("next", recurrent_state)]`` or
+            ``[output, context, ("next", recurrent_state)]``, instead of
+            ``out_key``, ``context_key`` and ``recurrent_state``.
+        default_recurrent_mode: the recurrent mode when
+            :class:`~torchrl.modules.set_recurrent_mode` does not set one.
+            Defaults to ``False``.
+        cell: a :class:`CTRNNCell` to wrap, instead of the size and cell
+            arguments above.
+
+    Attributes:
+        cell: the wrapped :class:`CTRNNCell`.
+        recurrent_mode: whether the module runs sequences (read-only).
+
+    Methods:
+        make_tensordict_primer: the :class:`~torchrl.envs.TensorDictPrimer`
+            that makes an environment carry the recurrent state.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.modules import set_recurrent_mode
+        >>> from ctrnn_torchrl.modules import CTRNNModule
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+        >>> ctrnn.in_keys, ctrnn.out_keys
+        (['observation', 'recurrent_state_ctrnn', 'is_init'], ['ctrnn_output', 'ctrnn_context', ('next', 'recurrent_state_ctrnn')])
+        >>> # one step on a batch of 4 environments, all starting a trial
+        >>> td = TensorDict({"observation": torch.rand(4, 1), "is_init": torch.ones(4, 1, dtype=torch.bool)}, [4])
+        >>> td = ctrnn(td)
+        >>> td["ctrnn_output"].shape, td["ctrnn_context"].shape, td["next", "recurrent_state_ctrnn"].shape
+        (torch.Size([4, 3]), torch.Size([4, 3]), torch.Size([4, 6]))
+        >>> # recurrent mode: 4 whole trials of 120 steps in one call, then BPTT
+        >>> trials = TensorDict({"observation": torch.rand(4, 120, 1),
+        ...                      "is_init": torch.zeros(4, 120, 1, dtype=torch.bool)}, [4, 120])
+        >>> trials["is_init"][:, 0] = True
+        >>> with set_recurrent_mode(True):
+        ...     trials = ctrnn(trials)
+        >>> trials["ctrnn_output"].shape
+        torch.Size([4, 120, 3])
+        >>> trials["ctrnn_output"].sum().backward()
+        >>> ctrnn.cell.w_rec.grad.shape
+        torch.Size([5, 10])
+        >>> # the primer that makes an environment (and a Collector) carry the state
+        >>> ctrnn.make_tensordict_primer()
+        TensorDictPrimer(primers=Composite(
+            recurrent_state_ctrnn: UnboundedContinuous(
+                shape=torch.Size([6]),
+                space=ContinuousBox(
+                    low=Tensor(shape=torch.Size([6]), device=cpu, dtype=torch.float32, contiguous=True),
+                    high=Tensor(shape=torch.Size([6]), device=cpu, dtype=torch.float32, contiguous=True)),
+                device=cpu,
+                dtype=torch.float32,
+                domain=continuous),
+            device=None,
+            shape=torch.Size([]),
+            data_cls=None), default_value={'recurrent_state_ctrnn': 0.0}, random=None)
+    """
+
+    def __init__(
+        self,
+        input_size: int | None = None,
+        hidden_size: int | None = None,
+        context_size: int | None = None,
+        output_size: int | None = None,
+        *,
+        tau: float | Sequence[float] | torch.Tensor = 5.0,
+        learn_tau: bool = False,
+        psi: float = 10.0,
+        feedback: Sequence[int] = (),
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "ctrnn_output",
+        context_key: NestedKey | None = "ctrnn_context",
+        recurrent_state: NestedKey = "recurrent_state_ctrnn",
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+        default_recurrent_mode: bool | None = None,
+        cell: CTRNNCell | None = None,
+    ) -> None:
+        super().__init__()
+        if cell is None:
+            cell = CTRNNCell(
+                input_size, hidden_size, context_size, output_size,
+                tau=tau, learn_tau=learn_tau, psi=psi, feedback=feedback,
+            )
+        else:
+            if not isinstance(cell, CTRNNCell):
+                raise TypeError(f"cell must be a CTRNNCell, got {type(cell).__name__}.")
+            given = [name for name, size in (("input_size", input_size), ("hidden_size", hidden_size),
+                                             ("context_size", context_size), ("output_size", output_size))
+                     if size is not None]
+            cell_kwargs = {"tau": tau, "learn_tau": learn_tau, "psi": psi, "feedback": tuple(feedback)}
+            given += [name for name, value in cell_kwargs.items()
+                      if torch.is_tensor(value) or value != _CELL_DEFAULTS[name]]
+            if given:
+                raise ValueError(f"A CTRNNCell instance cannot be passed along with {', '.join(given)}.")
+        if in_keys is None:
+            in_keys = [in_key, recurrent_state]
+        elif in_key != "observation" or recurrent_state != "recurrent_state_ctrnn":
+            raise ValueError("Pass either in_keys or in_key/recurrent_state, not both.")
+        if out_keys is None:
+            out_keys = [out_key, ("next", recurrent_state)]
+            if context_key is not None:
+                out_keys.insert(1, context_key)
+        elif out_key != "ctrnn_output" or context_key != "ctrnn_context" or recurrent_state != "recurrent_state_ctrnn":
+            raise ValueError("Pass either out_keys or out_key/context_key/recurrent_state, not both.")
+        in_keys = unravel_key_list(list(in_keys))
+        out_keys = unravel_key_list(list(out_keys))
+        if len(in_keys) == 2:
+            in_keys = in_keys + ["is_init"]
+        if len(in_keys) != 3 or in_keys[-1] != "is_init":
+            raise ValueError(
+                "CTRNNModule expects in_keys [input, recurrent_state] (and optionally a last 'is_init'), "
+                f"got {in_keys}."
+            )
+        if len(out_keys) not in (2, 3):
+            raise ValueError(
+                "CTRNNModule expects out_keys [output, ('next', recurrent_state)] or "
+                f"[output, context, ('next', recurrent_state)], got {out_keys}."
+            )
+        self.cell = cell
+        self.in_keys = in_keys
+        self.out_keys = out_keys
+        self._recurrent_mode = default_recurrent_mode
+
+    def make_tensordict_primer(self):
+        """Makes the :class:`~torchrl.envs.TensorDictPrimer` of the recurrent state.
+
+        The primer adds the state key (zeros of shape ``(state_size,)``,
+        expanded to the environment's batch size) to the environment's specs
+        and resets it to zero at every reset, so that :meth:`~torchrl.envs.EnvBase.step_mdp`
+        carries ``("next", state)`` to the root from step to step in a
+        :class:`~torchrl.envs.TransformedEnv` rollout or a
+        :class:`~torchrl.collectors.Collector`.
+
+        Examples:
+            >>> from torchrl.envs import TransformedEnv
+            >>> from ctrnn_torchrl.modules import CTRNNModule
+            >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+            >>> primer = ctrnn.make_tensordict_primer()
+            >>> primer.primers["recurrent_state_ctrnn"].shape
+            torch.Size([6])
+        """
+        from torchrl.envs import TensorDictPrimer
+
+        def make_tuple(key):
+            return key if isinstance(key, tuple) else (key,)
+
+        state_key = make_tuple(self.in_keys[1])
+        if make_tuple(self.out_keys[-1]) != ("next", *state_key):
+            raise RuntimeError(
+                "make_tensordict_primer is supposed to work with in_keys/out_keys that "
+                "have compatible names, ie. the out_keys should be named after ('next', <in_key>). Got "
+                f"in_keys={self.in_keys} and out_keys={self.out_keys} instead."
+            )
+        return TensorDictPrimer(
+            {state_key: Unbounded(shape=(self.cell.state_size,), dtype=self.cell.w_in.dtype)},
+            expand_specs=True,
+        )
+
+    @property
+    def recurrent_mode(self) -> bool:
+        """Whether the module runs whole sequences (set by :class:`~torchrl.modules.set_recurrent_mode`)."""
+        rm = recurrent_mode()
+        if rm is None:
+            return bool(self._recurrent_mode)
+        return rm
+
+    @recurrent_mode.setter
+    def recurrent_mode(self, value):
+        raise RuntimeError(
+            "recurrent_mode cannot be changed in-place. Please use the set_recurrent_mode context manager."
+        )
+
+    def set_recurrent_mode(self, mode: bool = True):
+        """Removed, as in :class:`~torchrl.modules.GRUModule` (TorchRL >= 0.8): raises ``RuntimeError``."""
+        raise RuntimeError(
+            "The ctrnn.set_recurrent_mode() API has been removed, as GRUModule's in TorchRL v0.8. "
+            "To set the recurrent mode, use the :class:`~torchrl.modules.set_recurrent_mode` context manager or "
+            "the `default_recurrent_mode` keyword argument in the constructor."
+        )
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """One step (any batch shape), or in recurrent mode the sequences on the last batch dim."""
+        in_key, state_key, init_key = self.in_keys
+        cell = self.cell
+        seq = self.recurrent_mode
+        if seq and tensordict.ndim == 0:
+            raise ValueError(
+                "CTRNNModule(recurrent_mode=True) requires the input tensordict to have at least "
+                "one batch dim (time). Got a 0-d tensordict."
+            )
+        batch = tensordict.shape
+        dtype = cell.w_in.dtype
+        x = _get(tensordict, in_key, batch + (cell.input_size,), dtype)
+        is_init = _get(tensordict, init_key, batch + (1,), torch.bool)
+        u = _get(tensordict, state_key, batch + (cell.state_size,), dtype, required=False)
+        if seq:
+            # The state entering the sequence is the one at its first step.
+            u0 = x.new_zeros(batch[:-1] + (cell.state_size,)) if u is None else u[..., 0, :]
+            states = cell.scan_states(x, u0, is_init)
+        else:
+            u0 = x.new_zeros(batch + (cell.state_size,)) if u is None else u
+            states = cell.scan_states(x.unsqueeze(-2), u0, is_init.unsqueeze(-2)).squeeze(-2)
+        act = torch.sigmoid(states)  # Eq. 11
+        tensordict.set(self.out_keys[0], act[..., : cell.output_size])
+        if len(self.out_keys) == 3:
+            tensordict.set(self.out_keys[1], act[..., cell.output_size :])
+        tensordict.set(self.out_keys[-1], states)
+        return tensordict
+
+
+def _get(
+    tensordict: TensorDictBase, key: NestedKey, shape: torch.Size, dtype: torch.dtype, required: bool = True
+) -> torch.Tensor | None:
+    """``tensordict[key]``, checked against the expected shape and dtype (``None`` if absent and not required)."""
+    value = tensordict.get(key, None)
+    if value is None:
+        if required:
+            raise KeyError(
+                f"CTRNNModule expects the key {key!r} of shape batch + {tuple(shape[-1:])} = {tuple(shape)}; "
+                f"it is missing from the tensordict (keys: {list(tensordict.keys(True, True))})."
+            )
+        return None
+    if value.shape != shape:
+        raise ValueError(
+            f"CTRNNModule expects {key!r} of shape batch + {tuple(shape[-1:])} = {tuple(shape)}, "
+            f"got {tuple(value.shape)}."
+        )
+    if value.dtype != dtype:
+        raise TypeError(f"CTRNNModule expects {key!r} of dtype {dtype}, got {value.dtype}.")
+    return value

@@ -1,0 +1,95 @@
+"""Exploration noise on the action output: one Ornstein-Uhlenbeck sequence per trial (SPEC §2)."""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+__all__ = ["TrialOUNoise"]
+
+
+class TrialOUNoise(TensorDictModuleBase):
+    """Adds a pre-drawn Ornstein-Uhlenbeck noise sequence to the action, indexed by the step count.
+
+    The paper adds "a random noise signal" to the action output (Sec. 2.3)
+    without saying which; SPEC §2 found white noise at 20 Hz filtered out by the
+    pendulum and OU noise with a ~5-step correlation to work. Unlike TorchRL's
+    ``OrnsteinUhlenbeckProcessModule`` (global RNG, per-frame annealing), the
+    whole trial's noise is drawn at :meth:`resample` from one
+    :class:`torch.Generator` per batch entry, so that each of ``N`` batched
+    learners gets exactly the noise a single learner with the same seed would.
+
+    Args:
+        max_steps: the trial length (the noise sequence length).
+        batch_size: the env batch shape (``()`` for one env, ``(N,)`` for ``N``).
+        correlation_steps: the OU correlation time in steps (default 5).
+        low, high: the action bounds the noisy action is clamped to.
+
+    Keyword Args:
+        action_key: the action (default ``"action"``).
+        step_count_key: the step index within the trial (``StepCounter``'s
+            ``"step_count"``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> noise = TrialOUNoise(120, (2,), low=-2.0, high=2.0)
+        >>> noise.resample(torch.tensor([0.4, 0.4]), [torch.Generator().manual_seed(s) for s in (0, 1)])
+        >>> td = TensorDict({"action": torch.zeros(2, 1), "step_count": torch.zeros(2, 1, dtype=torch.int64)}, [2])
+        >>> noise(td)["action"].shape
+        torch.Size([2, 1])
+    """
+
+    def __init__(
+        self,
+        max_steps: int,
+        batch_size: Sequence[int] = (),
+        *,
+        correlation_steps: float = 5.0,
+        low: float = -2.0,
+        high: float = 2.0,
+        action_key: NestedKey = "action",
+        step_count_key: NestedKey = "step_count",
+    ) -> None:
+        super().__init__()
+        if max_steps < 1 or not correlation_steps > 0 or not high > low:
+            raise ValueError(
+                f"need max_steps >= 1, correlation_steps > 0 and high > low; got {max_steps}, "
+                f"{correlation_steps}, [{low}, {high}]."
+            )
+        self.batch_size = torch.Size(batch_size)
+        self.decay = math.exp(-1.0 / correlation_steps)
+        self.low, self.high = low, high
+        self.in_keys = [action_key, step_count_key]
+        self.out_keys = [action_key]
+        self.register_buffer("noise", torch.zeros(*self.batch_size, max_steps))
+
+    def resample(self, sigma: torch.Tensor | float, generators: Sequence[torch.Generator]) -> None:
+        """Draws the next trial's noise: stationary OU with std ``sigma`` (per batch entry) in action units."""
+        n = self.batch_size.numel()
+        if len(generators) != n:
+            raise ValueError(f"need one generator per batch entry ({n}), got {len(generators)}.")
+        steps = self.noise.shape[-1]
+        eps = torch.stack([torch.randn(steps, generator=g) for g in generators]).reshape(self.noise.shape)
+        a = self.decay
+        scale = math.sqrt(1.0 - a * a)
+        x = torch.empty_like(eps)
+        x[..., 0] = eps[..., 0]
+        for t in range(1, steps):  # x[t] = a x[t-1] + sqrt(1 - a^2) eps[t], unit stationary variance
+            x[..., t] = a * x[..., t - 1] + scale * eps[..., t]
+        sigma = torch.as_tensor(sigma, dtype=x.dtype)
+        if sigma.dim():
+            sigma = sigma.reshape(*self.batch_size, 1)
+        self.noise.copy_(x * sigma)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action_key, step_key = self.in_keys
+        step = tensordict.get(step_key).clamp_max(self.noise.shape[-1] - 1)
+        noise = torch.gather(self.noise.expand(*tensordict.batch_size, -1), -1, step.reshape(*tensordict.batch_size, 1))
+        action = tensordict.get(action_key)
+        tensordict.set(action_key, (action + noise.to(action.dtype)).clamp(self.low, self.high))
+        return tensordict
