@@ -4,7 +4,8 @@ Both envs run random-action rollouts of 120 steps (one 6 s trial) behind the
 same transforms (StepCounter, InitTracker, RewardSum; ours adds
 AngleOnlyObservation), measured in the same run, at batch 1 and batch 256.
 "Batch 1" is the unbatched env of each (``make_swingup_env()`` and
-``PendulumEnv()``), the way a single trial is collected.
+``PendulumEnv()``), the way a single trial is collected; at batch 256 PendulumEnv
+(stateless, not batch-locked) gets its batch from a BatchSizeTransform.
 
     python benchmarks/env_step.py [--repeats 5] [--batch 1 256]
 """

@@ -50,7 +50,7 @@ def reference(torques, substeps=250, theta=0.0, omega=0.0):
 
 
 def run(env, torques):
-    """Steps ``env`` from a reset through ``torques`` (shape [steps, *batch]); stacks the outputs."""
+    """Steps ``env`` from a reset through ``torques`` ([steps, *batch]); stacks the outputs."""
     td = env.reset()
     outs = []
     for u in torques:
@@ -120,19 +120,22 @@ def energy_pump(td):
     return td
 
 
-def test_over_rotation_terminates_with_minus_one():
-    rollout = make_swingup_env().rollout(120, energy_pump)
+# A 10 ms control period moves theta by < 0.1 rad a step: the limit is checked to ~1.5%.
+@pytest.mark.parametrize("control_period", [DT, 0.01])
+def test_over_rotation_terminates_with_minus_one(control_period):
+    steps = round(6 / control_period)
+    env = make_swingup_env(control_period=control_period, max_steps=steps)
+    rollout = env.rollout(steps, energy_pump)
     nxt = rollout["next"]
-    steps = rollout.shape[0]
-    assert steps < 120
+    assert rollout.shape[0] < steps
     assert nxt["terminated"][-1].item() and nxt["done"][-1].item()
     assert nxt["reward"][-1].item() == -1.0
     assert abs(nxt["truth", "theta"][-1].item()) > 2 * math.pi
     assert not nxt["terminated"][:-1].any()
     assert (np.abs(nxt["truth", "theta"][:-1].numpy()) <= 2 * math.pi).all()
     assert ((nxt["reward"][:-1] >= 0) & (nxt["reward"][:-1] <= 1)).all()
-    # theta is unwrapped: it passes pi on the way to 2 pi.
-    assert np.abs(nxt["truth", "theta"].numpy()).max() > 2 * math.pi
+    # theta is unwrapped: it runs through pi without a 2 pi jump.
+    assert np.abs(np.diff(nxt["truth", "theta"][:, 0].numpy())).max() < 1.0
 
 
 def test_torque_is_clipped():
@@ -217,7 +220,8 @@ def test_rollout_resets_only_done_pendulums():
 
     rollout = env.rollout(120, policy, break_when_any_done=False)
     end = rollout["next", "terminated"][0, :, 0].nonzero()[0].item()
-    assert rollout["is_init"][0, end + 1].item() and rollout["truth", "theta"][0, end + 1].item() == 0
+    assert rollout["is_init"][0, end + 1].item()
+    assert rollout["truth", "theta"][0, end + 1].item() == 0
     assert not rollout["is_init"][1, 1:].any()
     steady = run(SwingUpPendulumEnv(), np.ones(120, np.float32))
     assert torch.equal(rollout["next", "truth", "theta"][1], steady["theta"])
@@ -246,9 +250,8 @@ def test_observation_mappings():
     np.testing.assert_allclose(obs[:, 1:], 0.5 + truth["theta_dot"] / (8 * math.pi), atol=1e-6)
     wrapped = make_swingup_env(mapping="wrapped").rollout(120, energy_pump)
     theta = wrapped["next", "truth", "theta"].double()
-    np.testing.assert_allclose(
-        wrapped["next", "observation"], torch.remainder(theta, 2 * math.pi) / (2 * math.pi), atol=1e-6
-    )
+    expected = torch.remainder(theta, 2 * math.pi) / (2 * math.pi)
+    np.testing.assert_allclose(wrapped["next", "observation"], expected, atol=1e-6)
     with pytest.raises(ValueError, match="mapping"):
         AngleOnlyObservation("sqrt")
 
@@ -258,8 +261,8 @@ def test_observation_mappings():
 def test_check_env_specs(batch_size, full_observation):
     env = make_swingup_env(batch_size, full_observation=full_observation)
     check_env_specs(env)
-    shape = () if batch_size is None else torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
-    assert env.batch_size == shape
+    expected = {None: (), 4: (4,), (2, 3): (2, 3)}[batch_size]
+    assert env.batch_size == expected
 
 
 @pytest.mark.parametrize("cls", [SerialEnv, ParallelEnv])
@@ -274,11 +277,16 @@ def test_batched_envs(cls):
         env.close()
 
 
-def test_euler_option_is_close_to_rk4():
+def test_euler_option_is_the_papers_first_order_scheme():
     euler = SwingUpPendulumEnv(integrator="euler", dtype=torch.float64)
     assert euler.substeps == 1000 and euler.control_period / euler.substeps == pytest.approx(5e-5)
-    diff = (run(euler, TORQUES[:40])["theta"] - run(SwingUpPendulumEnv(dtype=torch.float64), TORQUES[:40])["theta"]).abs()
-    assert 1e-6 < diff.max() < 1e-1
+    ref = reference(TORQUES[:40])[:, 0]
+    err = np.abs(run(euler, TORQUES[:40])["theta"][:, 0].numpy() - ref).max()
+    rk4 = run(SwingUpPendulumEnv(dtype=torch.float64), TORQUES[:40])["theta"][:, 0].numpy()
+    assert np.abs(rk4 - ref).max() * 100 < err < 1e-1  # close, but far less exact than RK4
+    coarse = SwingUpPendulumEnv(integrator="euler", substeps=500, dtype=torch.float64)
+    err_coarse = np.abs(run(coarse, TORQUES[:40])["theta"][:, 0].numpy() - ref).max()
+    assert 1.8 < err_coarse / err < 2.2  # explicit Euler converges at first order
 
 
 def test_set_seed_keeps_contract_and_determinism():
@@ -286,7 +294,8 @@ def test_set_seed_keeps_contract_and_determinism():
     assert isinstance(env.set_seed(0), int)
     first = env.rollout(20, energy_pump)
     env.set_seed(1)
-    assert torch.equal(env.rollout(20, energy_pump)["next", "truth", "theta"], first["next", "truth", "theta"])
+    again = env.rollout(20, energy_pump)
+    assert torch.equal(again["next", "truth", "theta"], first["next", "truth", "theta"])
 
 
 def test_hide_observation_on_gym_pendulum():
@@ -306,10 +315,8 @@ def test_hide_observation_on_gym_pendulum():
 
     hidden = env.rollout(5, policy)["next", "observation"]
     assert torch.equal(hidden, full.rollout(5, policy)["next", "observation"][:, :2])
-    assert torch.equal(
-        TransformedEnv(GymEnv("Pendulum-v1"), HideObservation([-1])).observation_spec["observation"].space.high,
-        spec.space.high,
-    )
+    negative = TransformedEnv(GymEnv("Pendulum-v1"), HideObservation([-1]))
+    assert negative.observation_spec["observation"] == spec
 
 
 @pytest.mark.parametrize(

@@ -235,10 +235,8 @@ def test_module_outputs_are_eq_11_of_the_cell_by_hand():
     _set_tiny_weights(module.cell)
     inputs = [0.2, 0.7]
     expected = _tiny_by_hand(inputs)
-    td = TensorDict(
-        {"observation": torch.tensor([[inputs[0]]], dtype=torch.float64), "is_init": torch.ones(1, 1, dtype=torch.bool)},
-        [1],
-    )
+    first = {"observation": torch.tensor([[inputs[0]]], dtype=torch.float64), "is_init": torch.ones(1, 1, dtype=torch.bool)}
+    td = TensorDict(first, [1])
     td = module(td)  # O(1), C(1) from I(0) and the reset state
     assert td["ctrnn_output"].item() == pytest.approx(expected[0][0], abs=1e-8)
     assert td["ctrnn_context"].item() == pytest.approx(expected[0][1], abs=1e-8)
@@ -356,8 +354,11 @@ def test_module_stacked_ensemble_parameters():
     modules = [paper_module() for _ in range(3)]
     params = TensorDict.from_modules(*modules, as_module=True)
     td = trials((3, 4), 12, resets=[((0, 1), 5)])
-    with params.to_module(modules[0]), set_recurrent_mode(True):
-        stacked = modules[0](td.clone())["ctrnn_output"]
+    with params.to_module(modules[0]):
+        with set_recurrent_mode(True):
+            stacked = modules[0](td.clone())["ctrnn_output"]
+        stepped = run_steps(modules[0], td.clone())["ctrnn_output"]  # a rollout of N batched learners
+    torch.testing.assert_close(stepped, stacked, rtol=0, atol=1e-6)
     for i, module in enumerate(modules):
         with set_recurrent_mode(True):
             single = module(td[i].clone())["ctrnn_output"]

@@ -29,9 +29,10 @@ VELOCITY_SCALE = 1 / (8 * math.pi)
 _DEFAULT_SUBSTEPS = {"rk4": 10, "euler": 1000}
 
 
-# The integrators take floats (one pendulum) or float64 arrays (a batch) with the
-# matching ``sin``: both do the same IEEE-754 operations, and Python floats cost
-# far less per operation than NumPy calls on one-element arrays.
+# The integrators take floats (one pendulum, with math.sin) or float64 arrays (a
+# batch, with np.sin): the same IEEE-754 operations in the same order, so a batch
+# reproduces separate runs bit for bit (tests/test_envs.py checks it), while Python
+# floats cost far less per operation than NumPy calls on one-element arrays.
 
 
 def _rk4(theta, omega, drive, a, b, h, n, sin):
@@ -110,9 +111,11 @@ class SwingUpPendulumEnv(EnvBase):
           job (see :func:`make_swingup_env`).
 
     The env is stateful (the float64 state lives in the env) and batch-locked;
-    ``batch_size=(N,)`` runs ``N`` independent pendulums, each bit-identical to a
-    separate run, and a ``"_reset"`` mask resets only the selected ones. It is
+    ``batch_size=(N,)`` runs ``N`` independent pendulums in one vectorised step,
+    each equal to a separate run, and a ``"_reset"`` mask (as sent by rollouts
+    with ``break_when_any_done=False``) resets only the selected ones. It is
     deterministic: :meth:`set_seed` keeps TorchRL's contract but changes nothing.
+    Over-rotation is checked on the state at the end of each control step.
 
     Keyword Args:
         mass: ``m`` in kg (paper: 0.5).

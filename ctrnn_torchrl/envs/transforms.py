@@ -9,7 +9,6 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import ObservationTransform, Transform
-from torchrl.envs.transforms.utils import _set_missing_tolerance
 
 __all__ = ["AngleOnlyObservation", "HideObservation"]
 
@@ -58,6 +57,7 @@ class AngleOnlyObservation(Transform):
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
+        >>> from ctrnn_torchrl.envs import SwingUpPendulumEnv
         >>> env = TransformedEnv(SwingUpPendulumEnv(), AngleOnlyObservation())
         >>> td = env.reset()
         >>> td["observation"], td["truth", "theta"]
@@ -206,8 +206,7 @@ class HideObservation(ObservationTransform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        with _set_missing_tolerance(self, True):
-            return self._call(tensordict_reset)
+        return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         key = self.in_keys[0]

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase, unravel_key_list
-from tensordict.nn import dispatch, TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Unbounded
 from torchrl.modules import recurrent_mode
@@ -19,10 +19,11 @@ _CELL_DEFAULTS = {"tau": 5.0, "learn_tau": False, "psi": 10.0, "feedback": ()}
 
 
 class CTRNNModule(TensorDictModuleBase):
-    """A TensorDict module around :class:`~ctrnn_torchrl.modules.CTRNNCell`, in the manner of :class:`~torchrl.modules.GRUModule`.
+    """The CTRNN as a recurrent TensorDict module, in the manner of :class:`~torchrl.modules.GRUModule`.
 
-    The module reads the external input ``I(t)``, the state ``u(t)`` of the
-    output and context units (Eqs. 9-10) and the ``"is_init"`` marker of
+    The module wraps a :class:`~ctrnn_torchrl.modules.CTRNNCell`. It reads the
+    external input ``I(t)``, the state ``u(t)`` of the output and context units
+    (Eqs. 9-10) and the ``"is_init"`` marker of
     :class:`~torchrl.envs.InitTracker`; it writes the output activations
     ``O(t+1)``, the context activations ``C(t+1)`` (Eq. 11) and, under
     ``"next"``, the state ``u(t+1)``. Where ``is_init`` is true, the state is
@@ -88,43 +89,34 @@ class CTRNNModule(TensorDictModuleBase):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule as Mod, TensorDictSequential as Seq
         >>> from torchrl.modules import set_recurrent_mode
+        >>> from ctrnn_torchrl.envs import make_swingup_env
         >>> from ctrnn_torchrl.modules import CTRNNModule
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <torch._C.Generator object at ...>
-        >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+        >>> _ = torch.manual_seed(0)
+        >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))  # the paper's net
         >>> ctrnn.in_keys, ctrnn.out_keys
-        (['observation', 'recurrent_state_ctrnn', 'is_init'], ['ctrnn_output', 'ctrnn_context', ('next', 'recurrent_state_ctrnn')])
-        >>> # one step on a batch of 4 environments, all starting a trial
+        (['observation', 'recurrent_state_ctrnn', 'is_init'],
+         ['ctrnn_output', 'ctrnn_context', ('next', 'recurrent_state_ctrnn')])
+        >>> # one step on a batch of 4, all starting a trial
         >>> td = TensorDict({"observation": torch.rand(4, 1), "is_init": torch.ones(4, 1, dtype=torch.bool)}, [4])
         >>> td = ctrnn(td)
         >>> td["ctrnn_output"].shape, td["ctrnn_context"].shape, td["next", "recurrent_state_ctrnn"].shape
         (torch.Size([4, 3]), torch.Size([4, 3]), torch.Size([4, 6]))
-        >>> # recurrent mode: 4 whole trials of 120 steps in one call, then BPTT
-        >>> trials = TensorDict({"observation": torch.rand(4, 120, 1),
-        ...                      "is_init": torch.zeros(4, 120, 1, dtype=torch.bool)}, [4, 120])
-        >>> trials["is_init"][:, 0] = True
+        >>> # a policy: the U output mapped to the torque range [-2, 2] N m
+        >>> policy = Seq(ctrnn, Mod(lambda o: 4 * o[..., 2:3] - 2, in_keys=["ctrnn_output"], out_keys=["action"]))
+        >>> env = make_swingup_env().append_transform(ctrnn.make_tensordict_primer())
+        >>> trial = env.rollout(120, policy)  # the primer carries the state from step to step
+        >>> trial["ctrnn_context"].shape, trial["recurrent_state_ctrnn"][0].abs().max().item()
+        (torch.Size([120, 3]), 0.0)
+        >>> # recurrent mode, the training path: the whole trial in one call, then BPTT
         >>> with set_recurrent_mode(True):
-        ...     trials = ctrnn(trials)
-        >>> trials["ctrnn_output"].shape
-        torch.Size([4, 120, 3])
-        >>> trials["ctrnn_output"].sum().backward()
+        ...     replay = ctrnn(trial.exclude("ctrnn_output").clone())
+        >>> torch.allclose(replay["ctrnn_output"], trial["ctrnn_output"], atol=1e-6)
+        True
+        >>> replay["ctrnn_output"].sum().backward()
         >>> ctrnn.cell.w_rec.grad.shape
         torch.Size([5, 10])
-        >>> # the primer that makes an environment (and a Collector) carry the state
-        >>> ctrnn.make_tensordict_primer()
-        TensorDictPrimer(primers=Composite(
-            recurrent_state_ctrnn: UnboundedContinuous(
-                shape=torch.Size([6]),
-                space=ContinuousBox(
-                    low=Tensor(shape=torch.Size([6]), device=cpu, dtype=torch.float32, contiguous=True),
-                    high=Tensor(shape=torch.Size([6]), device=cpu, dtype=torch.float32, contiguous=True)),
-                device=cpu,
-                dtype=torch.float32,
-                domain=continuous),
-            device=None,
-            shape=torch.Size([]),
-            data_cls=None), default_value={'recurrent_state_ctrnn': 0.0}, random=None)
     """
 
     def __init__(
@@ -161,7 +153,7 @@ class CTRNNModule(TensorDictModuleBase):
                      if size is not None]
             cell_kwargs = {"tau": tau, "learn_tau": learn_tau, "psi": psi, "feedback": tuple(feedback)}
             given += [name for name, value in cell_kwargs.items()
-                      if torch.is_tensor(value) or value != _CELL_DEFAULTS[name]]
+                      if not (isinstance(value, (bool, int, float, tuple)) and value == _CELL_DEFAULTS[name])]
             if given:
                 raise ValueError(f"A CTRNNCell instance cannot be passed along with {', '.join(given)}.")
         if in_keys is None:
@@ -204,7 +196,6 @@ class CTRNNModule(TensorDictModuleBase):
         :class:`~torchrl.collectors.Collector`.
 
         Examples:
-            >>> from torchrl.envs import TransformedEnv
             >>> from ctrnn_torchrl.modules import CTRNNModule
             >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
             >>> primer = ctrnn.make_tensordict_primer()
@@ -250,7 +241,6 @@ class CTRNNModule(TensorDictModuleBase):
             "the `default_recurrent_mode` keyword argument in the constructor."
         )
 
-    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One step (any batch shape), or in recurrent mode the sequences on the last batch dim."""
         in_key, state_key, init_key = self.in_keys

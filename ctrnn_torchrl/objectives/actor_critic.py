@@ -159,10 +159,10 @@ class CTRNNActorCriticLoss(LossModule):
         return self.ensemble_params.to_module(self.cell)
 
     def _get(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        try:
-            return tensordict.get(key)
-        except KeyError:
-            raise KeyError(f"CTRNNActorCriticLoss needs the key {key!r} in the trials it is given.") from None
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"CTRNNActorCriticLoss needs the key {key!r} in the trials it is given.")
+        return value
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Computes the three losses on a batch of whole trials ``[*E, B, T]``."""

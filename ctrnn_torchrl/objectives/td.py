@@ -101,10 +101,10 @@ class ContinuousTDEstimator(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         value_key, reward_key, mask_key = self.in_keys
-        for key in (value_key, reward_key):
-            if key not in tensordict.keys(include_nested=True):
+        value, reward = tensordict.get(value_key, None), tensordict.get(reward_key, None)
+        for key, tensor in ((value_key, value), (reward_key, reward)):
+            if tensor is None:
                 raise KeyError(f"ContinuousTDEstimator needs the key {key!r} in its input.")
-        value = tensordict.get(value_key)
         if value.shape[-1:] != (1,) or value.shape[:-1] != tensordict.batch_size:
             raise ValueError(
                 f"{value_key!r} must have shape batch + (1,) = {tuple(tensordict.batch_size) + (1,)}, "
@@ -113,9 +113,8 @@ class ContinuousTDEstimator(TensorDictModuleBase):
         mask = tensordict.get(mask_key, None)
         if mask is None:
             mask = torch.ones(tensordict.batch_size, dtype=torch.bool, device=value.device)
-        reward = tensordict.get(reward_key).squeeze(-1)
         td_error = continuous_td_error(
-            value.squeeze(-1), reward, mask.reshape(tensordict.batch_size), tau_value=self.tau_value, dt=self.dt
+            value.squeeze(-1), reward.squeeze(-1), mask.reshape(tensordict.batch_size), tau_value=self.tau_value, dt=self.dt
         )  # Eq. 5
         tensordict.set(self.out_keys[0], td_error.unsqueeze(-1))
         tensordict.set(self.out_keys[1], (value.squeeze(-1) + td_error).unsqueeze(-1))  # Eq. 12

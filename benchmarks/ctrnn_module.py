@@ -1,0 +1,113 @@
+"""Cost of the CTRNN module against TorchRL's GRUModule of the same hidden size.
+
+Both modules (hidden size 10; the CTRNN is the paper's 1-10-3-3 net with V, U
+fed back) are measured in the same run, through their TensorDict interface:
+
+(a) one step in step mode at batch 1 (the collection path, under no_grad):
+    microseconds per call;
+(b) forward + backward in recurrent mode over 64 trials of 120 steps (the BPTT
+    training path; ``is_init`` at the first step of each trial): ms per call.
+
+The rounds alternate between the two modules and the best round is kept, so
+that load from other processes affects both alike.
+
+    python benchmarks/ctrnn_module.py [--rounds 7] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.modules import GRUModule, set_recurrent_mode
+
+from ctrnn_torchrl.modules import CTRNNModule
+
+HIDDEN = 10
+BATCH, STEPS = 64, 120
+
+
+def _modules():
+    gru = GRUModule(1, HIDDEN, in_key="observation", out_key="gru_output")
+    ctrnn = CTRNNModule(1, HIDDEN, 3, 3, feedback=(1, 2))
+    return {"ctrnn": (ctrnn, "ctrnn_output"), "gru": (gru, "gru_output")}
+
+
+def _step_inputs() -> TensorDict:
+    """One step of a batch-1 rollout, mid-trial, with both modules' recurrent states."""
+    return TensorDict(
+        {
+            "observation": torch.rand(1, 1),
+            "is_init": torch.zeros(1, 1, dtype=torch.bool),
+            "recurrent_state_ctrnn": torch.zeros(1, 6),
+            "recurrent_state": torch.zeros(1, 1, HIDDEN),
+        },
+        [1],
+    )
+
+
+def _trial_inputs() -> TensorDict:
+    is_init = torch.zeros(BATCH, STEPS, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    return TensorDict({"observation": torch.rand(BATCH, STEPS, 1), "is_init": is_init}, [BATCH, STEPS])
+
+
+def _step(module, key, td):
+    def run():
+        with torch.no_grad():
+            return module(td.copy())[key]
+
+    return run
+
+
+def _train(module, key, td):
+    def run():
+        with set_recurrent_mode(True):
+            out = module(td.copy())[key]
+        out.sum().backward()
+
+    return run
+
+
+def _best(runs: dict, calls: int, rounds: int) -> dict:
+    """Best-of-``rounds`` seconds per call of each function, rounds interleaved."""
+    for run in runs.values():
+        for _ in range(max(1, calls // 10)):  # warm-up
+            run()
+    best = dict.fromkeys(runs, float("inf"))
+    for _ in range(rounds):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            for _ in range(calls):
+                run()
+            best[name] = min(best[name], (time.perf_counter() - start) / calls)
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    modules = _modules()
+    step_td, trial_td = _step_inputs(), _trial_inputs()
+    step = _best({name: _step(m, k, step_td) for name, (m, k) in modules.items()}, 500, args.rounds)
+    train = _best({name: _train(m, k, trial_td) for name, (m, k) in modules.items()}, 5, args.rounds)
+    print(f"CTRNNModule(1, {HIDDEN}, 3, 3) vs GRUModule(1, {HIDDEN}); torch {torch.__version__}, "
+          f"{args.threads} thread(s), best of {args.rounds} interleaved rounds")
+    print(f"{'':44} {'CTRNN':>10} {'GRU':>10} {'ratio':>7} {'target':>7}")
+    for label, best, unit, scale, target in (
+        ("(a) step mode, batch 1 [us/call]", step, "us", 1e6, 1.0),
+        (f"(b) recurrent fwd+bwd, {BATCH} x {STEPS} [ms/call]", train, "ms", 1e3, 2.0),
+    ):
+        ratio = best["ctrnn"] / best["gru"]
+        print(f"{label:44} {best['ctrnn'] * scale:>10.1f} {best['gru'] * scale:>10.1f} {ratio:>7.2f} "
+              f"{'<= ' + str(target):>7}")
+    print("ratio = CTRNN / GRU")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""Wall time per trial of N learners run as one batch, against N = 1 measured in the same run.
+
+    python benchmarks/learners.py [--trials 4] [--sizes 1 4 16 64] [--threads 1]
+
+Each size builds ``BatchedLearners(range(N))`` on the default preset, warms up
+with one trial, then times ``--trials`` trials (collection + database + 30
+epochs of BPTT). Target (issue 7): N = 16 costs <= 2x the wall time of N = 1.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from ctrnn_torchrl.learners import PRESETS, BatchedLearners
+
+
+def time_per_trial(n: int, trials: int) -> tuple[float, float, float]:
+    learners = BatchedLearners(list(range(n)), PRESETS["default"])
+    learners.run_trial()
+    wall = collect = train = 0.0
+    for _ in range(trials):
+        t0 = time.perf_counter()
+        result = learners.run_trial()
+        wall += time.perf_counter() - t0
+        collect += result["collect_s"]
+        train += result["train_s"]
+    return wall / trials, collect / trials, train / trials
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=4)
+    parser.add_argument("--sizes", type=int, nargs="*", default=[1, 4, 16, 64])
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"{'N':>4} {'s/trial':>9} {'collect s':>10} {'train s':>9} {'ratio vs N=1':>13} {'s/learner-trial':>16}")
+    base = None
+    for n in args.sizes:
+        wall, collect, train = time_per_trial(n, args.trials)
+        base = base or wall
+        print(f"{n:>4} {wall:>9.3f} {collect:>10.3f} {train:>9.3f} {wall / base:>13.2f} {wall / n:>16.4f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""Batched learners: learner k of a batch is the single learner of the same seed; runs resume after SIGKILL."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = LearnerConfig(epochs=3, train_trials=4, sigma_decay_trials=5)
+
+
+def _returns(learners, trials):
+    return torch.stack([learners.run_trial()["returns"] for _ in range(trials)], -1)
+
+
+def test_learner_k_of_a_batch_equals_a_single_run():
+    settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3}, {"phi": 50.0}]
+    batched = _returns(BatchedLearners([0, 1, 2], SMALL, settings), 10)
+    single = _returns(BatchedLearners([1], SMALL, settings[1:2]), 10)
+    torch.testing.assert_close(batched[1], single[0], atol=1e-4, rtol=0)
+    # the learners really are different: other seeds and settings give other returns
+    assert (batched[0] - batched[1]).abs().max() > 1e-2
+
+
+def test_learning_changes_the_policy_and_the_database_fills():
+    learners = BatchedLearners([3], SMALL)
+    first = learners.params.clone()
+    result = None
+    for _ in range(4):
+        result = learners.run_trial()
+    assert len(learners.buffers[0]) >= 1
+    assert (learners.params["w_out"] - first["w_out"]).abs().max() > 1e-3
+    assert result["rollout"].shape == (1, 120)
+    assert learners.buffers[0].trials_offered == 4
+
+
+def test_bad_settings_raise():
+    with pytest.raises(ValueError, match="only"):
+        BatchedLearners([0], SMALL, [{"lr": 0.1}])
+    with pytest.raises(ValueError, match="one override"):
+        BatchedLearners([0, 1], SMALL, [{}])
+    with pytest.raises(ValueError, match="threshold_ratio"):
+        LearnerConfig(threshold_ratio=1.5)
+    with pytest.raises(ValueError, match="unknown"):
+        SMALL.replace(nonsense=1)
+
+
+def _recipe(out, *extra):
+    return [
+        sys.executable, str(ROOT / "recipes" / "pendulum_swingup.py"), "--seeds", "0-1", "--max-trials", "6",
+        "--out", str(out), "--threads", "1", "--set", "epochs=2", "train_trials=3", *extra,
+    ]
+
+
+def test_a_killed_run_resumes_without_losing_or_repeating_a_trial(tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    whole = tmp_path / "whole"
+    subprocess.run(_recipe(whole), check=True, env=env, capture_output=True, timeout=600)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_recipe(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = killed / "checkpoint.pt"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if ckpt.exists() and torch.load(ckpt, weights_only=False)["learners"]["trial"] >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    trials_at_kill = torch.load(ckpt, weights_only=False)["learners"]["trial"]
+    assert 2 <= trials_at_kill < 6
+    subprocess.run(_recipe(killed), check=True, env=env, capture_output=True, timeout=600)
+    for name in ("seed0", "seed1"):
+        a = json.loads((whole / name / "metrics.json").read_text())
+        b = json.loads((killed / name / "metrics.json").read_text())
+        assert len(a["returns"]) == len(b["returns"]) == 6
+        assert a["returns"] == pytest.approx(b["returns"], abs=1e-6)
+        assert a["stored"] == b["stored"]
+    for png in ("learning_curve", "phase_portraits", "time_course", "context_vs_speed"):
+        assert (killed / "seed0" / f"{png}.png").stat().st_size > 1000
+    assert "Success:" in (killed / "summary.md").read_text()
