@@ -2,12 +2,36 @@
 from __future__ import annotations
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from .writers import TOTAL_REWARD_KEY, TRIAL_INDEX_KEY, RewardThresholdWriter
 
 __all__ = ["ConsolidationReplayBuffer"]
+
+
+class _FilledPartStorage(LazyTensorStorage):
+    """A :class:`~torchrl.data.LazyTensorStorage` whose ``state_dict`` holds only the filled part.
+
+    TorchRL's saves the whole preallocated capacity: for a database that stores
+    one trial in ten, a checkpoint after every trial would write mostly zeros.
+    """
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        if self.initialized:
+            state["_storage"] = self._storage[: self._len].clone().state_dict()  # a view would save it all
+        return state
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        filled = state_dict["_storage"]
+        if state_dict["initialized"]:
+            filled = TensorDict().load_state_dict(filled, strict=False)
+            full = filled[:1].expand(self.max_size, *filled.shape[1:]).clone().zero_() if filled.shape[0] else None
+            if full is not None:
+                full[: filled.shape[0]] = filled
+                state_dict = {**state_dict, "_storage": full.state_dict()}
+        super().load_state_dict(state_dict)
 
 
 class ConsolidationReplayBuffer(TensorDictReplayBuffer):
@@ -81,7 +105,7 @@ class ConsolidationReplayBuffer(TensorDictReplayBuffer):
         **kwargs,
     ) -> None:
         super().__init__(
-            storage=LazyTensorStorage(capacity),
+            storage=_FilledPartStorage(capacity),
             writer=RewardThresholdWriter(
                 ratio, window=window, max_steps=max_steps, reward_key=reward_key, mask_key=mask_key
             ),

@@ -2,13 +2,15 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
+from torchrl.envs import EnvBase
 
 from ..analysis.metrics import is_hold, trial_mask
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
@@ -19,7 +21,7 @@ from .config import PER_LEARNER, LearnerConfig
 
 __all__ = ["BatchedLearners"]
 
-# What a stored trial keeps: what the loss reads, plus the true state for the figures.
+# What a stored trial keeps: what the loss reads, plus the true state for the figures (where the env has it).
 TRIAL_KEYS = (
     "observation",
     "action",
@@ -49,6 +51,13 @@ class BatchedLearners:
         overrides: optional per-learner settings, one dict per learner, for the
             plain-number fields in :data:`~ctrnn_torchrl.learners.config.PER_LEARNER`.
 
+    Keyword Args:
+        env_factory: ``env_factory(n)`` returns the env of ``n`` batched tasks, a
+            TorchRL env with an ``"observation"`` key, a ``StepCounter`` and an
+            ``InitTracker``, rewards in about ``[0, 1]`` (V is a sigmoid unit) and
+            a bounded action spec. Default: :func:`~ctrnn_torchrl.envs.make_swingup_env`
+            with the config's observation, trial length and integrator.
+
     Examples:
         >>> learners = BatchedLearners([0, 1], LearnerConfig(epochs=2))
         >>> result = learners.run_trial()
@@ -61,6 +70,8 @@ class BatchedLearners:
         seeds: Sequence[int],
         config: LearnerConfig | None = None,
         overrides: Sequence[dict] | None = None,
+        *,
+        env_factory: Callable[[int], EnvBase] | None = None,
     ) -> None:
         config = config or LearnerConfig()
         n = len(seeds)
@@ -82,32 +93,49 @@ class BatchedLearners:
         def per(name):
             return torch.tensor([getattr(c, name) for c in self.configs], dtype=torch.float32)
 
-        obs_size = 2 if config.full_observation else 1
+        if env_factory is None:
+            env_factory = functools.partial(
+                make_swingup_env, full_observation=config.full_observation, max_steps=config.max_steps,
+                integrator=config.integrator,
+            )
+        self.env = env_factory(n)
+        if self.env.batch_size != (n,):
+            raise ValueError(f"env_factory({n}) must return an env of batch size ({n},), got {tuple(self.env.batch_size)}.")
+        obs_size = self.env.observation_spec["observation"].shape[-1]
+        spec = self.env.action_spec
+        low, high = float(spec.space.low.min()), float(spec.space.high.max())
+        self.action_range = (low, high)
+        # Output units: the predicted observation, then V, then U (Sec. 2.3); V and U are fed back.
+        value_index, action_index = obs_size, obs_size + 1
         modules = []
         for seed, cfg in zip(self.seeds, self.configs):
             torch.manual_seed(seed)
-            modules.append(self._make_module(cfg, obs_size))
+            modules.append(
+                CTRNNModule(
+                    obs_size, cfg.hidden_size, cfg.context_size, obs_size + 2, tau=cfg.tau,
+                    learn_tau=cfg.learn_tau, psi=cfg.psi, feedback=(value_index, action_index),
+                )
+            )
         self.params = TensorDict.from_modules(*[m.cell for m in modules], as_module=True)
         self.module = modules[0]
+        self.noise = TrialOUNoise(config.max_steps, (n,), correlation_steps=config.noise_correlation, low=low, high=high)
         self.policy = TensorDictSequential(
-            self.module,
-            ActorCriticHead(),
-            TrialOUNoise(config.max_steps, (n,), correlation_steps=config.noise_correlation),
-        )
-        self.noise = self.policy[-1]
-        self.env = make_swingup_env(
-            batch_size=n, full_observation=config.full_observation, max_steps=config.max_steps,
-            integrator=config.integrator,
+            self.module, ActorCriticHead(0, value_index, action_index, low=low, high=high), self.noise
         )
         self.env.append_transform(self.module.make_tensordict_primer())
         self.loss = CTRNNActorCriticLoss(
             self.module,
             phi=per("phi"),
             tau_value=per("tau_value"),
+            action_low=low,
+            action_high=high,
             prediction_coeff=config.prediction_coeff,
             value_coeff=config.value_coeff,
             action_coeff=config.action_coeff,
             recompute_targets=config.recompute_targets,
+            prediction_index=0,
+            value_index=value_index,
+            action_index=action_index,
             ensemble_params=self.params,
         )
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
@@ -122,14 +150,6 @@ class BatchedLearners:
         self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
 
-    @staticmethod
-    def _make_module(cfg: LearnerConfig, obs_size: int) -> CTRNNModule:
-        psi = cfg.psi
-        return CTRNNModule(
-            obs_size, cfg.hidden_size, cfg.context_size, 2 + obs_size, tau=cfg.tau, learn_tau=cfg.learn_tau,
-            psi=psi, feedback=(obs_size, obs_size + 1),
-        )
-
     def sigma(self, trial: int) -> torch.Tensor:
         """Each learner's exploration std (output units) at ``trial``."""
         frac = min(trial / self.config.sigma_decay_trials, 1.0)
@@ -138,10 +158,11 @@ class BatchedLearners:
     @torch.no_grad()
     def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
         """One trial of every learner, noise std ``sigma`` (output units); adds the ``"mask"`` key."""
-        self.noise.resample(torch.as_tensor(sigma) * 4.0, self.generators)  # output units -> N·m
+        low, high = self.action_range
+        self.noise.resample(torch.as_tensor(sigma) * (high - low), self.generators)  # output -> action units
         with self.params.to_module(self.module.cell):
             rollout = self.env.rollout(self.config.max_steps, self.policy, break_when_any_done=False)
-        rollout = rollout.select(*TRIAL_KEYS)
+        rollout = rollout.select(*TRIAL_KEYS, strict=False)
         rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
         return apply_failure_penalty(rollout)
 

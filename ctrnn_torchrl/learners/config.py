@@ -45,7 +45,7 @@ class LearnerConfig:
     lr: float = 1e-2
     train_trials: int = 10
     train_on: str = "best"
-    capacity: int = 5000
+    capacity: int = 2000
     full_observation: bool = False
     max_steps: int = 120
     integrator: str = "rk4"

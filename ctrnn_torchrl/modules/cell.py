@@ -7,6 +7,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from .fused import fused_scan_states
+
 __all__ = ["CTRNNCell"]
 
 
@@ -150,6 +152,8 @@ class CTRNNCell(nn.Module):
         x: torch.Tensor,
         u: torch.Tensor,
         is_init: torch.Tensor | None = None,
+        *,
+        fused: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Runs the network over a sequence (time on dim ``-2`` of ``x``).
 
@@ -158,6 +162,7 @@ class CTRNNCell(nn.Module):
             u: state entering the first step, ``[*E, *B, state_size]``.
             is_init: optional ``[*E, *B, T, 1]`` booleans; where true, the state
                 entering that step is reset to zero (a new trial starts there).
+            fused: use the hand-written BPTT (see :meth:`scan_states`).
 
         ``*E`` are the ensemble dims of the parameters (none for one network;
         ``[N]`` for ``N`` stacked learners) and ``*B`` any batch dims.
@@ -168,7 +173,7 @@ class CTRNNCell(nn.Module):
             context units ``[*E, *B, T, context_size]`` after each step, and the
             state after the last step ``[*E, *B, state_size]``.
         """
-        states = self.scan_states(x, u, is_init)
+        states = self.scan_states(x, u, is_init, fused=fused)
         act = torch.sigmoid(states)  # Eq. 11
         return act[..., : self.output_size], act[..., self.output_size :], states[..., -1, :]
 
@@ -177,8 +182,16 @@ class CTRNNCell(nn.Module):
         x: torch.Tensor,
         u: torch.Tensor,
         is_init: torch.Tensor | None = None,
+        *,
+        fused: bool = False,
     ) -> torch.Tensor:
-        """Like :meth:`scan`, but returns the state ``u(t+1)`` after every step, ``[*E, *B, T, state_size]``."""
+        """Like :meth:`scan`, but returns the state ``u(t+1)`` after every step, ``[*E, *B, T, state_size]``.
+
+        ``fused=True`` (at most one ensemble dim) runs the recurrence as one
+        :mod:`~ctrnn_torchrl.modules.fused` autograd function with a
+        hand-written BPTT: the same values, several times cheaper to
+        differentiate, but not for :func:`torch.vmap`.
+        """
         n_ens = self.w_in.dim() - 2
         self._check_scan_inputs(x, u, is_init, n_ens)
         ens = x.shape[:n_ens]
@@ -189,9 +202,8 @@ class CTRNNCell(nn.Module):
         n_b = u.shape[-2]
         affine = _AFFINE.get(n_ens, _affine)
         # Eq. 6, the part that does not depend on the recurrence, for all steps at once.
-        drive = affine(self.b_hidden.unsqueeze(-2), x, self.w_in).reshape(*ens, n_b, steps, -1).unbind(-2)
-        if is_init is not None:
-            reset = is_init.reshape(*ens, n_b, steps, 1).unbind(-2)
+        drive = affine(self.b_hidden.unsqueeze(-2), x, self.w_in).reshape(*ens, n_b, steps, -1)
+        reset = None if is_init is None else is_init.reshape(*ens, n_b, steps, 1)
         # Eq. 10 as u(t+1) = offset + decay * u(t) + gain * y(t).
         rate = (-self.log_tau.unsqueeze(-2)).exp() * self.dt  # dt / tau
         decay = 1.0 - rate
@@ -199,6 +211,22 @@ class CTRNNCell(nn.Module):
         offset = -0.5 * gain
         w_rec, w_out, b_out = self.w_rec, self.w_out, self.b_out.unsqueeze(-2)
         rec = self._rec
+        if fused and n_ens <= 1:
+            def e(v):  # the fused function takes one ensemble dim
+                return v if n_ens else v.unsqueeze(0)
+
+            def time_first(v):  # [*E, B, T, k] -> [T, E, B, k]
+                return e(v).movedim(-2, 0)
+
+            states = fused_scan_states(
+                time_first(drive), e(u), None if reset is None else time_first(reset),
+                e(w_rec), e(w_out), e(b_out), e(decay), e(gain), e(offset), rec,
+            )  # [T, E, B, S]
+            states = states.movedim(0, -2)
+            return (states if n_ens else states.squeeze(0)).reshape(*ens, *batch, steps, -1)
+        drive = drive.unbind(-2)
+        if reset is not None:
+            reset = reset.unbind(-2)
         states = []
         for t in range(steps):
             if is_init is not None:

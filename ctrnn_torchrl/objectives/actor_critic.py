@@ -68,6 +68,9 @@ class CTRNNActorCriticLoss(LossModule):
         ensemble_params: stacked parameters of ``N`` learners
             (``TensorDict.from_modules(*cells, as_module=True)``); the batch then
             has a leading learner dim.
+        fused: run BPTT through the hand-written backward of
+            :mod:`ctrnn_torchrl.modules.fused` (default) instead of autograd
+            on the step loop; the same gradients, cheaper.
 
     Examples:
         >>> import torch
@@ -126,6 +129,7 @@ class CTRNNActorCriticLoss(LossModule):
         value_index: int = 1,
         action_index: int = 2,
         ensemble_params: TensorDictParams | None = None,
+        fused: bool = True,
     ) -> None:
         super().__init__()
         cell = getattr(network, "cell", network)
@@ -148,6 +152,7 @@ class CTRNNActorCriticLoss(LossModule):
         self.action_low, self.action_high = float(action_low), float(action_high)
         self.prediction_coeff, self.value_coeff, self.action_coeff = prediction_coeff, value_coeff, action_coeff
         self.recompute_targets = recompute_targets
+        self.fused = fused
         self.prediction_index, self.value_index, self.action_index = prediction_index, value_index, action_index
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -178,7 +183,8 @@ class CTRNNActorCriticLoss(LossModule):
         action = self._get(tensordict, keys.action).squeeze(-1)
         lead = tensordict.batch_size[:-1]
         with self._params():
-            out, _, _ = self.cell.scan(obs, obs.new_zeros(*lead, self.cell.state_size))  # BPTT from the reset state
+            # BPTT over whole trials from the reset state.
+            out, _, _ = self.cell.scan(obs, obs.new_zeros(*lead, self.cell.state_size), fused=self.fused)
         value = out[..., self.value_index]
         maskf = mask.to(value.dtype)
         # Mean over each learner's valid steps (the last two dims), summed over learners.

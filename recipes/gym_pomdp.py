@@ -1,0 +1,340 @@
+"""Train the CTRNN actor-critic on a Gymnasium task with part of the observation hidden.
+
+The learner is the library's own :class:`~ctrnn_torchrl.learners.BatchedLearners`
+(the same CTRNN module, loss and consolidation buffer as the swing-up recipe);
+only the environment changes. By default it is Gymnasium's ``Pendulum-v1``
+(observation ``[cos theta, sin theta, theta_dot]``, reward in
+``[-16.2736, 0]``, random start, 200 steps) with ``theta_dot`` hidden: the task
+of rl-zoo's ``PendulumNoVel-v1``. :func:`make_gym_pomdp_env` builds the batch of
+``n`` tasks that the learners need:
+
+    gymnasium.make_vec(env_id, n, "sync") -> GymWrapper -> HideObservation(hide)
+    -> ObservationNorm (observation bounds -> [0, 1]) -> RewardScaling (reward range -> [0, 1])
+    -> StepCounter(max_steps) -> InitTracker
+
+Each learner's task is seeded with the learner's seed, so a run repeats and a
+learner sees the same episodes whatever batch it runs in. Each trial: every
+learner runs one episode with exploration noise -> offers it to its database ->
+trains (``BatchedLearners.run_trial``). At the end, every learner's network
+runs noise-free from ``--eval-starts`` fixed starts. ``metrics.json`` and
+``summary.md`` report returns on Gymnasium's own reward scale (the reward map
+undone) and the environment steps used; ``logs/`` holds one CSV log per learner.
+
+    python recipes/gym_pomdp.py --seeds 0-2 --max-trials 300 --out runs/gym_pomdp
+    python recipes/gym_pomdp.py --seeds 0 --max-trials 50 --set epochs=10 lr=0.005 --out runs/try
+
+Another task needs a box observation whose visible entries have finite bounds,
+a one-dimensional box action, ``--reward-range=LOW,HIGH`` of its per-step
+reward and, as the learners treat a terminated episode as a failure (the
+paper's over-rotation penalty), no termination on success.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import re
+import statistics
+import time
+from pathlib import Path
+from typing import Sequence
+
+import gymnasium
+import torch
+from tqdm import tqdm
+
+from torchrl.data import Bounded
+from torchrl.envs import GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv
+from torchrl.record.loggers import CSVLogger
+
+from ctrnn_torchrl.envs import HideObservation
+from ctrnn_torchrl.learners import PRESETS, BatchedLearners, LearnerConfig
+
+#: Reward ranges of the tasks the recipe knows; others need ``--reward-range``.
+#: Pendulum-v1: ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``|theta| <= pi``,
+#: ``|theta_dot| <= 8``, ``|u| <= 2``.
+REWARD_RANGES = {"Pendulum-v1": (-(math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2), 0.0)}
+
+#: The published recurrent baseline on the same task (rl-baselines3-zoo, benchmark.md).
+ANCHOR = {
+    "algorithm": "sb3-contrib RecurrentPPO (ppo_lstm), rl-zoo PendulumNoVel-v1",
+    "return_mean": -217.933,
+    "return_std": 140.094,
+    "env_steps": 100_000,
+    "source": "rl-baselines3-zoo benchmark.md",
+}
+
+#: Settings for Pendulum-v1 (200-step episodes): the library's defaults with the
+#: exploration decay fitted to a few hundred trials.
+DEFAULT_CONFIG = PRESETS["default"].replace(max_steps=200, sigma_decay_trials=300)
+
+#: Gymnasium seeds of the noise-free evaluation starts (one start per seed, the same for every learner).
+EVAL_SEED = 1_000_000
+
+
+def make_gym_pomdp_env(
+    num_envs: int,
+    env_id: str = "Pendulum-v1",
+    *,
+    hide: Sequence[int] = (2,),
+    max_steps: int = 200,
+    reward_range: tuple[float, float] | None = None,
+    seeds: Sequence[int] | None = None,
+) -> TransformedEnv:
+    """``num_envs`` copies of a Gymnasium task as one TorchRL env, with observation entries hidden.
+
+    The env :class:`~ctrnn_torchrl.learners.BatchedLearners` expects of an
+    ``env_factory``: batch size ``(num_envs,)``, an ``"observation"`` mapped to
+    ``[0, 1]`` from the task's observation bounds
+    (:class:`~torchrl.envs.ObservationNorm`), a reward mapped to ``[0, 1]`` from
+    ``reward_range`` (:class:`~torchrl.envs.RewardScaling`), a
+    :class:`~torchrl.envs.StepCounter` and an :class:`~torchrl.envs.InitTracker`.
+    The tasks run in-process (a Gymnasium ``SyncVectorEnv`` without auto-reset,
+    wrapped by :class:`~torchrl.envs.GymWrapper`), which is faster than
+    ``GymEnv(env_id, num_envs=n)``'s worker processes for cheap tasks.
+
+    Args:
+        num_envs: the number of tasks (learners).
+        env_id: a Gymnasium id with a box observation of finite bounds (after
+            hiding) and a one-dimensional box action.
+
+    Keyword Args:
+        hide: the observation entries to hide (:class:`~ctrnn_torchrl.envs.HideObservation`).
+        max_steps: steps per episode, at most the task's own time limit.
+        reward_range: ``(low, high)`` of the per-step reward; defaults to
+            :data:`REWARD_RANGES` ``[env_id]``.
+        seeds: one Gymnasium seed per task (``None``: unseeded).
+
+    Examples:
+        >>> env = make_gym_pomdp_env(3, seeds=[0, 1, 2])
+        >>> env.batch_size, env.observation_spec["observation"].shape  # theta_dot is gone
+        (torch.Size([3]), torch.Size([3, 2]))
+        >>> bool(env.rollout(200)["next", "reward"].min() >= 0)
+        True
+    """
+    if reward_range is None:
+        if env_id not in REWARD_RANGES:
+            raise ValueError(
+                f"no known reward range for {env_id!r} (known: {sorted(REWARD_RANGES)}); pass reward_range=(low, high)."
+            )
+        reward_range = REWARD_RANGES[env_id]
+    r_low, r_high = map(float, reward_range)
+    if not r_high > r_low:
+        raise ValueError(f"reward_range must be (low, high) with high > low, got {reward_range}.")
+    if seeds is not None and len(seeds) != num_envs:
+        raise ValueError(f"need one seed per task ({num_envs}), got {len(seeds)}.")
+    limit = gymnasium.spec(env_id).max_episode_steps
+    if limit is not None and max_steps > limit:
+        raise ValueError(f"max_steps={max_steps} exceeds {env_id}'s time limit of {limit} steps.")
+    tasks = gymnasium.make_vec(
+        env_id, num_envs=num_envs, vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.DISABLED},
+    )
+    env = TransformedEnv(GymWrapper(tasks), HideObservation(list(hide)))
+    action = env.action_spec_unbatched
+    if not isinstance(action, Bounded) or action.shape != (1,):
+        raise ValueError(f"{env_id}: the CTRNN drives one bounded action, got the action spec {action}.")
+    obs = env.observation_spec_unbatched["observation"]
+    low, high = (obs.space.low, obs.space.high) if isinstance(obs, Bounded) else (None, None)
+    if low is None or not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise ValueError(
+            f"{env_id}: the visible observation needs finite bounds to be mapped to [0, 1], got {obs}; "
+            "hide the unbounded entries."
+        )
+    env.append_transform(ObservationNorm(loc=low, scale=high - low, in_keys=["observation"], standard_normal=True))
+    env.append_transform(RewardScaling(loc=r_low, scale=r_high - r_low, standard_normal=True))
+    env.append_transform(StepCounter(max_steps))
+    env.append_transform(InitTracker())
+    if seeds is not None:
+        env.reset(seed=[int(s) for s in seeds])  # Gymnasium's vector reset: one seed per task
+    return env
+
+
+def gym_returns(env: TransformedEnv, rollout) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-learner episode returns on the task's own reward scale, and the steps they took.
+
+    Undoes ``env``'s :class:`~torchrl.envs.RewardScaling` on the rewards of a
+    :meth:`BatchedLearners.collect` rollout ``[n, T]``. Exact for episodes that
+    are not terminated; a terminated one carries the library's failure penalty
+    on its last steps, which has no counterpart on the task's scale.
+    """
+    scaling = next((t for t in env.transform if isinstance(t, RewardScaling)), None)
+    if scaling is None:
+        raise ValueError("gym_returns needs the env's RewardScaling transform (see make_gym_pomdp_env).")
+    mask = rollout.get("mask")
+    reward = rollout.get(("next", "reward")).squeeze(-1) * scaling.scale + scaling.loc
+    return (reward * mask).sum(-1), mask.sum(-1)
+
+
+def evaluate(learners: BatchedLearners, starts: int) -> torch.Tensor:
+    """Noise-free episode returns (task scale) of every learner from ``starts`` fixed starts, ``[n, starts]``.
+
+    Start ``j`` is the first reset after seeding every task with
+    ``EVAL_SEED + j``: the same initial state for every learner and every run.
+    """
+    out = []
+    for j in range(starts):
+        learners.env.reset(seed=[EVAL_SEED + j] * learners.n)
+        out.append(gym_returns(learners.env, learners.evaluate())[0])
+    return torch.stack(out, -1)
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    return statistics.fmean(values), statistics.pstdev(values)
+
+
+def write_summary(metrics: dict, path: Path) -> None:
+    """The per-seed table and the anchor, as Markdown."""
+    last = metrics["last_episodes"]
+    steps = metrics["env_steps_per_learner"]
+    lines = [
+        f"# CTRNN actor-critic on {metrics['env_id']} with observation entries {metrics['hidden']} hidden",
+        "",
+        f"{metrics['trials']} trials per learner ({steps} environment steps), training wall time "
+        f"{metrics['wall_s']:.0f} s (all learners batched in one process). Returns on the task's own reward "
+        f"scale: mean of the last {last} training episodes (with exploration noise), and of noise-free "
+        f"episodes from {metrics['eval_starts']} fixed starts.",
+        "",
+        f"| seed | last {last} episodes | noise-free eval | best episode | trials stored |",
+        "|---|---|---|---|---|",
+    ]
+    for name, s in metrics["learners"].items():
+        ev = "" if s["eval_mean"] is None else f"{s['eval_mean']:.1f}"
+        lines.append(f"| {name} | {s['last_mean']:.1f} | {ev} | {s['best']:.1f} | {s['trials_stored']} |")
+    agg = metrics["over_seeds"]
+    ev = "" if agg["eval_mean"] is None else f"{agg['eval_mean']:.1f} ± {agg['eval_std']:.1f}"
+    lines.append(f"| **mean ± std over seeds** | {agg['last_mean']:.1f} ± {agg['last_std']:.1f} | {ev} | | |")
+    a = metrics["anchor"]
+    lines += [
+        "",
+        f"Anchor: {a['algorithm']}: {a['return_mean']:.0f} ± {a['return_std']:.0f} after "
+        f"{a['env_steps']:,} environment steps ({a['source']}).",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+
+
+def parse_ints(text: str) -> list[int]:
+    """``"0-2"`` -> [0, 1, 2]; ``"0,3,7"`` -> [0, 3, 7]; ``"-1"`` -> [-1]."""
+    out = []
+    for part in text.split(","):
+        match = re.fullmatch(r"\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*)?", part)
+        if match is None:
+            raise argparse.ArgumentTypeError(f"expected ints and ranges such as 0-2,5, got {text!r}")
+        lo, hi = match.groups()
+        out.extend(range(int(lo), int(hi) + 1) if hi is not None else [int(lo)])
+    return out
+
+
+def parse_set(items: Sequence[str]) -> dict:
+    """``["epochs=10", "train_on=recent", "threshold_window=None"]`` -> LearnerConfig changes."""
+    defaults = LearnerConfig()
+    names = [f.name for f in dataclasses.fields(LearnerConfig)]
+    changes = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in names:
+            raise SystemExit(f"--set expects NAME=VALUE, NAME one of {', '.join(names)}; got {item!r}")
+        kind = type(getattr(defaults, name))
+        try:
+            if value == "None":
+                changes[name] = None
+            elif kind is bool:
+                changes[name] = {"true": True, "false": False}[value.lower()]
+            else:
+                changes[name] = kind(value)
+        except (KeyError, ValueError):
+            raise SystemExit(f"--set {name}: expected a {kind.__name__} (or None), got {value!r}") from None
+    return changes
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=parse_ints, default=[0, 1, 2], help="learners, batched: e.g. 0-2 or 0,5")
+    parser.add_argument("--max-trials", type=int, default=300, help="episodes per learner (default 300)")
+    parser.add_argument("--out", type=Path, default=Path("runs/gym_pomdp"), help="output folder")
+    parser.add_argument("--env-id", default="Pendulum-v1", help="a Gymnasium id (default Pendulum-v1)")
+    parser.add_argument("--hide", type=parse_ints, default=[2],
+                        help="observation entries to hide (default 2: theta_dot)")
+    parser.add_argument("--reward-range", type=lambda s: tuple(map(float, s.split(","))), default=None,
+                        metavar="LOW,HIGH", help="per-step reward range (default: known for Pendulum-v1)")
+    parser.add_argument("--max-steps", type=int, default=None, help="steps per episode (default: the config's, 200)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override LearnerConfig fields")
+    parser.add_argument("--last", type=int, default=10, help="report the mean of the last N episodes (default 10)")
+    parser.add_argument("--eval-starts", type=int, default=5, help="noise-free evaluation episodes (default 5)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    changes = parse_set(args.set)
+    if args.max_steps is not None:
+        changes["max_steps"] = args.max_steps
+    config = DEFAULT_CONFIG.replace(**changes)
+    reward_range = args.reward_range or REWARD_RANGES.get(args.env_id)
+    factory = functools.partial(
+        make_gym_pomdp_env, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,
+        reward_range=reward_range, seeds=args.seeds,
+    )
+    learners = BatchedLearners(args.seeds, config, env_factory=factory)
+    names = [f"seed{s}" for s in args.seeds]
+    args.out.mkdir(parents=True, exist_ok=True)
+    loggers = [CSVLogger(exp_name=name, log_dir=str(args.out / "logs")) for name in names]
+
+    returns = [[] for _ in names]
+    stored = [0 for _ in names]
+    env_steps = 0
+    start = time.perf_counter()
+    bar = tqdm(range(args.max_trials), desc="trial")
+    for trial in bar:
+        result = learners.run_trial()
+        episode, steps = gym_returns(learners.env, result["rollout"])
+        env_steps += int(steps[0])
+        for k, logger in enumerate(loggers):
+            returns[k].append(float(episode[k]))
+            stored[k] += bool(result["stored"][k])
+            for key, value in (("return", float(episode[k])), ("return_mapped", float(result["returns"][k])),
+                               ("stored", float(result["stored"][k])), ("trials_stored", float(stored[k]))):
+                logger.log_scalar(key, value, step=trial)
+        bar.set_postfix(ret=f"{float(episode.mean()):.0f}", best=f"{max(max(r) for r in returns):.0f}")
+    wall = time.perf_counter() - start
+    evals = evaluate(learners, args.eval_starts) if args.eval_starts > 0 else None
+
+    per_learner = {}
+    for k, name in enumerate(names):
+        last = returns[k][-args.last:]
+        per_learner[name] = {
+            "seed": args.seeds[k],
+            "returns": returns[k],
+            "last_mean": statistics.fmean(last),
+            "best": max(returns[k]),
+            "trials_stored": stored[k],
+            "eval_returns": None if evals is None else evals[k].tolist(),
+            "eval_mean": None if evals is None else float(evals[k].mean()),
+        }
+    last_mean, last_std = _mean_std([s["last_mean"] for s in per_learner.values()])
+    eval_mean, eval_std = (None, None) if evals is None else _mean_std([s["eval_mean"] for s in per_learner.values()])
+    metrics = {
+        "env_id": args.env_id,
+        "hidden": args.hide,
+        "reward_range": list(reward_range),
+        "trials": args.max_trials,
+        "env_steps_per_learner": env_steps,
+        "env_steps_all_learners": env_steps * learners.n,
+        "wall_s": wall,
+        "last_episodes": args.last,
+        "eval_starts": args.eval_starts,
+        "config": dataclasses.asdict(config),
+        "learners": per_learner,
+        "over_seeds": {"last_mean": last_mean, "last_std": last_std, "eval_mean": eval_mean, "eval_std": eval_std},
+        "anchor": ANCHOR,
+    }
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_summary(metrics, args.out / "summary.md")
+    print((args.out / "summary.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
