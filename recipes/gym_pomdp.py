@@ -16,7 +16,8 @@ Each learner's task is seeded with the learner's seed, so a run repeats and a
 learner sees the same episodes whatever batch it runs in. Each trial: every
 learner runs one episode with exploration noise -> offers it to its database ->
 trains (``BatchedLearners.run_trial``). At the end, every learner's network
-runs noise-free from ``--eval-starts`` fixed starts. ``metrics.json`` and
+runs noise-free from ``--eval-starts`` fixed starts, as does a constant
+mid-range action (no torque) for reference. ``metrics.json`` and
 ``summary.md`` report returns on Gymnasium's own reward scale (the reward map
 undone) and the environment steps used; ``logs/`` holds one CSV log per learner.
 
@@ -49,6 +50,7 @@ from torchrl.data import Bounded
 from torchrl.envs import GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
+from ctrnn_torchrl.analysis.metrics import trial_mask
 from ctrnn_torchrl.envs import HideObservation
 from ctrnn_torchrl.learners import PRESETS, BatchedLearners, LearnerConfig
 
@@ -181,6 +183,22 @@ def evaluate(learners: BatchedLearners, starts: int) -> torch.Tensor:
     return torch.stack(out, -1)
 
 
+def constant_action_returns(learners: BatchedLearners, starts: int) -> list[float]:
+    """Task-scale returns of the constant mid-range action (Pendulum: no torque) from :func:`evaluate`'s starts.
+
+    The do-nothing reference for the evaluation returns.
+    """
+    env = learners.env
+    action = torch.full(env.action_spec.shape, sum(learners.action_range) / 2)
+    out = []
+    for j in range(starts):
+        env.reset(seed=[EVAL_SEED + j] * learners.n)
+        rollout = env.rollout(learners.config.max_steps, lambda td: td.set("action", action), break_when_any_done=False)
+        rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
+        out.append(float(gym_returns(env, rollout)[0][0]))
+    return out
+
+
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
     return statistics.fmean(values), statistics.pstdev(values)
 
@@ -192,7 +210,7 @@ def write_summary(metrics: dict, path: Path) -> None:
     lines = [
         f"# CTRNN actor-critic on {metrics['env_id']} with observation entries {metrics['hidden']} hidden",
         "",
-        f"{metrics['trials']} trials per learner ({steps} environment steps), training wall time "
+        f"{metrics['trials']} trials per learner ({steps} environment steps each), training wall time "
         f"{metrics['wall_s']:.0f} s (all learners batched in one process). Returns on the task's own reward "
         f"scale: mean of the last {last} training episodes (with exploration noise), and of noise-free "
         f"episodes from {metrics['eval_starts']} fixed starts.",
@@ -206,6 +224,9 @@ def write_summary(metrics: dict, path: Path) -> None:
     agg = metrics["over_seeds"]
     ev = "" if agg["eval_mean"] is None else f"{agg['eval_mean']:.1f} ± {agg['eval_std']:.1f}"
     lines.append(f"| **mean ± std over seeds** | {agg['last_mean']:.1f} ± {agg['last_std']:.1f} | {ev} | | |")
+    base = metrics["constant_action"]
+    if base["eval_mean"] is not None:
+        lines.append(f"| constant mid-range action (reference) | | {base['eval_mean']:.1f} | | |")
     a = metrics["anchor"]
     lines += [
         "",
@@ -266,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-starts", type=int, default=5, help="noise-free evaluation episodes (default 5)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = parser.parse_args(argv)
+    if args.max_trials < 1 or args.last < 1 or args.eval_starts < 0:
+        parser.error("need --max-trials >= 1, --last >= 1 and --eval-starts >= 0.")
     torch.set_num_threads(args.threads)
 
     changes = parse_set(args.set)
@@ -284,15 +307,15 @@ def main(argv: list[str] | None = None) -> int:
 
     returns = [[] for _ in names]
     stored = [0 for _ in names]
-    env_steps = 0
+    env_steps = [0 for _ in names]
     start = time.perf_counter()
     bar = tqdm(range(args.max_trials), desc="trial")
     for trial in bar:
         result = learners.run_trial()
         episode, steps = gym_returns(learners.env, result["rollout"])
-        env_steps += int(steps[0])
         for k, logger in enumerate(loggers):
             returns[k].append(float(episode[k]))
+            env_steps[k] += int(steps[k])
             stored[k] += bool(result["stored"][k])
             for key, value in (("return", float(episode[k])), ("return_mapped", float(result["returns"][k])),
                                ("stored", float(result["stored"][k])), ("trials_stored", float(stored[k]))):
@@ -300,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.set_postfix(ret=f"{float(episode.mean()):.0f}", best=f"{max(max(r) for r in returns):.0f}")
     wall = time.perf_counter() - start
     evals = evaluate(learners, args.eval_starts) if args.eval_starts > 0 else None
+    reference = constant_action_returns(learners, args.eval_starts) if args.eval_starts > 0 else None
 
     per_learner = {}
     for k, name in enumerate(names):
@@ -310,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
             "last_mean": statistics.fmean(last),
             "best": max(returns[k]),
             "trials_stored": stored[k],
+            "env_steps": env_steps[k],
             "eval_returns": None if evals is None else evals[k].tolist(),
             "eval_mean": None if evals is None else float(evals[k].mean()),
         }
@@ -320,14 +345,17 @@ def main(argv: list[str] | None = None) -> int:
         "hidden": args.hide,
         "reward_range": list(reward_range),
         "trials": args.max_trials,
-        "env_steps_per_learner": env_steps,
-        "env_steps_all_learners": env_steps * learners.n,
+        "env_steps_per_learner": max(env_steps),
+        "env_steps_all_learners": sum(env_steps),
         "wall_s": wall,
         "last_episodes": args.last,
         "eval_starts": args.eval_starts,
         "config": dataclasses.asdict(config),
         "learners": per_learner,
         "over_seeds": {"last_mean": last_mean, "last_std": last_std, "eval_mean": eval_mean, "eval_std": eval_std},
+        "constant_action": {
+            "eval_returns": reference, "eval_mean": None if reference is None else statistics.fmean(reference),
+        },
         "anchor": ANCHOR,
     }
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))

@@ -65,10 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override config fields")
     parser.add_argument("--sweep", nargs="*", default=[], metavar="NAME=V1,V2",
                         help=f"grid over per-learner settings {PER_LEARNER}, crossed with the seeds")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default 1: the ops are tiny, more threads only contend)")
     args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
 
     changes = {k: v[0] for k, v in parse_assignments(args.set).items()}
     if args.no_context:

@@ -74,15 +74,17 @@ def test_recipe_smoke(tmp_path):
     assert gym_pomdp.main(argv) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["env_id"] == "Pendulum-v1" and metrics["hidden"] == [2]
-    assert metrics["env_steps_per_learner"] == 3 * 200
+    assert metrics["env_steps_per_learner"] == 3 * 200 and metrics["env_steps_all_learners"] == 2 * 3 * 200
     assert metrics["config"]["epochs"] == 1 and metrics["config"]["max_steps"] == 200
     assert sorted(metrics["learners"]) == ["seed0", "seed1"]
     low = gym_pomdp.REWARD_RANGES["Pendulum-v1"][0] * 200
     for seed in metrics["learners"].values():
         assert len(seed["returns"]) == 3 and all(low <= r <= 0 for r in seed["returns"])
+        assert seed["env_steps"] == 3 * 200
         assert seed["last_mean"] == pytest.approx(sum(seed["returns"][-2:]) / 2)
         assert len(seed["eval_returns"]) == 2 and all(low <= r <= 0 for r in seed["eval_returns"])
     assert math.isfinite(metrics["over_seeds"]["last_mean"]) and math.isfinite(metrics["over_seeds"]["eval_mean"])
+    assert len(metrics["constant_action"]["eval_returns"]) == 2
     assert metrics["anchor"]["return_mean"] == pytest.approx(-217.933)
     summary = (tmp_path / "summary.md").read_text()
     assert "| seed0 |" in summary and "RecurrentPPO" in summary
