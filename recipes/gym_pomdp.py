@@ -25,9 +25,10 @@ undone) and the environment steps used; ``logs/`` holds one CSV log per learner.
     python recipes/gym_pomdp.py --seeds 0 --max-trials 50 --set epochs=10 lr=0.005 --out runs/try
 
 Another task needs a box observation whose visible entries have finite bounds,
-a one-dimensional box action, ``--reward-range=LOW,HIGH`` of its per-step
-reward and, as the learners treat a terminated episode as a failure (the
-paper's over-rotation penalty), no termination on success.
+a one-dimensional box action and ``--reward-range=LOW,HIGH`` of its per-step
+reward. The learners treat a terminated episode as a failure (the paper's
+over-rotation penalty); for a task that terminates on success, pass
+``--set failure_penalty_steps=0``.
 """
 from __future__ import annotations
 

@@ -48,8 +48,16 @@ def parse_assignments(items: list[str]) -> dict[str, list]:
         name, sep, values = item.partition("=")
         if not sep:
             raise SystemExit(f"expected NAME=VALUE[,VALUE...], got {item!r}")
-        out[name] = [ast.literal_eval(v) if v not in ("None",) else None for v in values.split(",")]
+        out[name] = [_value(v) for v in values.split(",")]
     return out
+
+
+def _value(text: str):
+    """A Python literal (``0.5``, ``None``, ``True``), else the text itself (``recent``)."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -103,6 +103,8 @@ class BatchedLearners:
             raise ValueError(f"env_factory({n}) must return an env of batch size ({n},), got {tuple(self.env.batch_size)}.")
         obs_size = self.env.observation_spec["observation"].shape[-1]
         spec = self.env.action_spec
+        if spec.shape[-1:] != (1,):
+            raise ValueError(f"the learners drive a one-dimensional action, the env's is of shape {tuple(spec.shape)}.")
         low, high = float(spec.space.low.min()), float(spec.space.high.max())
         self.action_range = (low, high)
         # Output units: the predicted observation, then V, then U (Sec. 2.3); V and U are fed back.
@@ -164,7 +166,9 @@ class BatchedLearners:
             rollout = self.env.rollout(self.config.max_steps, self.policy, break_when_any_done=False)
         rollout = rollout.select(*TRIAL_KEYS, strict=False)
         rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
-        return apply_failure_penalty(rollout)
+        if not self.config.failure_penalty_steps:
+            return rollout
+        return apply_failure_penalty(rollout, steps=self.config.failure_penalty_steps)  # Sec. 3
 
     def _training_batch(self) -> TensorDictBase:
         cfg = self.config

@@ -21,7 +21,9 @@ class LearnerConfig:
     (``threshold_window=None``, the paper) or the last ``threshold_window``.
     Training (Sec. 2.3): ``epochs`` Adam steps per trial at ``lr`` on the
     ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals
-    or the most ``"recent"`` (all of them while there are fewer).
+    or the most ``"recent"`` (all of them while there are fewer). A terminated
+    trial gets ``r = -1`` on its last ``failure_penalty_steps`` steps (Sec. 3;
+    0 turns it off, for tasks where termination is not a failure).
     """
 
     hidden_size: int = 10
@@ -46,6 +48,7 @@ class LearnerConfig:
     train_trials: int = 10
     train_on: str = "best"
     capacity: int = 2000
+    failure_penalty_steps: int = 5
     full_observation: bool = False
     max_steps: int = 120
     integrator: str = "rk4"
@@ -56,6 +59,8 @@ class LearnerConfig:
         for name in ("hidden_size", "epochs", "train_trials", "max_steps", "capacity", "sigma_decay_trials"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.failure_penalty_steps < 0:
+            raise ValueError(f"failure_penalty_steps must be >= 0, got {self.failure_penalty_steps}.")
         if self.context_size < 0:
             raise ValueError(f"context_size must be >= 0, got {self.context_size}.")
         for name in ("tau", "psi", "tau_value", "phi", "lr", "noise_correlation"):
