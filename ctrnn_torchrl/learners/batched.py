@@ -34,6 +34,9 @@ TRIAL_KEYS = (
     ("next", "truth", "theta_dot"),
 )
 
+# What the loss reads of a stored trial.
+LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", "reward"), "mask", "state_value")
+
 
 class BatchedLearners:
     """``N`` independent CTRNN actor-critic learners (Sec. 2.3-2.4) run as one computation.
@@ -171,6 +174,7 @@ class BatchedLearners:
         return apply_failure_penalty(rollout, steps=self.config.failure_penalty_steps)  # Sec. 3
 
     def _training_batch(self) -> TensorDictBase:
+        """Each learner's chosen stored trials, padded (mask false) to one width: ``[N, K, T]``."""
         cfg = self.config
         k = cfg.train_trials
         parts = []
@@ -179,15 +183,13 @@ class BatchedLearners:
         width = max(p.shape[0] for p in parts)
         padded = []
         for p in parts:
-            p = p.select(*self.loss_keys)
+            p = p.select(*LOSS_KEYS)
             if p.shape[0] < width:
                 pad = p[:1].expand(width - p.shape[0], p.shape[1]).clone()
                 pad.set("mask", torch.zeros_like(pad.get("mask")))
                 p = torch.cat([p, pad], 0)
             padded.append(p)
         return torch.stack(padded, 0)
-
-    loss_keys = ("observation", ("next", "observation"), "action", ("next", "reward"), "mask", "state_value")
 
     def train(self) -> dict:
         """``epochs`` Adam steps of BPTT on each learner's chosen stored trials."""
@@ -243,6 +245,7 @@ class BatchedLearners:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restores a :meth:`state_dict` of learners built with the same seeds and config."""
         if state["seeds"] != self.seeds:
             raise ValueError(f"checkpoint is of seeds {state['seeds']}, not {self.seeds}.")
         self.trial = state["trial"]
