@@ -105,14 +105,17 @@ def test_cell_no_context_ablation():
 
 
 def test_cell_learn_tau_stays_positive_and_gets_gradients():
-    cell = CTRNNCell(1, 10, 3, 3, tau=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], learn_tau=True)
-    assert isinstance(cell.log_tau, torch.nn.Parameter)
+    cell = CTRNNCell(1, 10, 3, 3, tau=[1.5, 2.0, 3.0, 4.0, 5.0, 6.0], learn_tau=True)
+    assert isinstance(cell.log_tau_excess, torch.nn.Parameter)
+    torch.testing.assert_close(cell.tau, torch.tensor([1.5, 2.0, 3.0, 4.0, 5.0, 6.0]))
     out, ctx, _ = cell.scan(torch.rand(2, 8, 1), torch.zeros(2, 6))
     (out.sum() + ctx.sum()).backward()
-    assert cell.log_tau.grad is not None and bool(torch.all(cell.log_tau.grad != 0))
+    assert cell.log_tau_excess.grad is not None and bool(torch.all(cell.log_tau_excess.grad != 0))
     with torch.no_grad():
-        cell.log_tau -= 100.0  # any learnt value still maps to a positive tau
-    assert bool(torch.all(cell.tau > 0))
+        cell.log_tau_excess -= 100.0  # any learnt value still maps to tau >= dt (a decay in [0, 1))
+    assert bool(torch.all(cell.tau >= cell.dt))
+    with pytest.raises(ValueError, match="above dt"):
+        CTRNNCell(1, 10, 3, 3, tau=1.0, learn_tau=True)
 
 
 def test_cell_scan_shape_errors():
@@ -194,7 +197,7 @@ def test_cell_gradcheck_float64():
         with TensorDict(dict(zip(names, values)), []).to_module(cell):
             return cell.scan(x, u, is_init)
 
-    assert "log_tau" in names and "psi" in names  # tau is learnt; psi (a buffer) is checked too
+    assert "log_tau_excess" in names and "psi" in names  # tau is learnt; psi (a buffer) is checked too
     assert torch.autograd.gradcheck(scan, (x, u, *params.values()))
 
 

@@ -49,8 +49,9 @@ class CTRNNCell(nn.Module):
     Keyword Args:
         tau: time constant of the output and context units, a number or one
             value per unit (``output_size + context_size``). Default 5 (Sec. 3).
-        learn_tau: if ``True``, ``tau`` is a parameter, kept positive by
-            learning ``log tau`` (the self-determined tau of the paper's Sec. 5).
+        learn_tau: if ``True``, ``tau`` is learnt (the self-determined tau of
+            the paper's Sec. 5) as ``tau = dt + exp(log_tau_excess)``, which keeps
+            it above ``dt`` so that Eq. 10 stays a stable leak; it must start above ``dt``.
         psi: output gain ``psi`` of Eq. 9. Default 10 (SPEC: >= 6 is needed for
             the outputs to span their range).
         dt: integration step of Eq. 10 (paper: 1).
@@ -118,8 +119,13 @@ class CTRNNCell(nn.Module):
             )
         if not bool(torch.all(tau > 0)) or not bool(torch.all(torch.isfinite(tau))):
             raise ValueError(f"tau must be positive and finite, got {tau.tolist()}.")
-        if learn_tau:
-            self.log_tau = nn.Parameter(tau.log())
+        self.learn_tau = bool(learn_tau)
+        if self.learn_tau:
+            # tau = dt + exp(.) keeps the decay 1 - dt/tau of Eq. 10 in [0, 1): a learnt
+            # tau below dt would make the leaky units oscillate and diverge.
+            if not bool(torch.all(tau > dt)):
+                raise ValueError(f"a learnt tau must start above dt={dt}, got {tau.tolist()}.")
+            self.log_tau_excess = nn.Parameter((tau - dt).log())
         else:
             self.register_buffer("log_tau", tau.log())
         self.register_buffer("psi", torch.full((state_size,), float(psi)))
@@ -145,7 +151,7 @@ class CTRNNCell(nn.Module):
     @property
     def tau(self) -> torch.Tensor:
         """The time constant of each output and context unit."""
-        return self.log_tau.exp()
+        return self.dt + self.log_tau_excess.exp() if self.learn_tau else self.log_tau.exp()
 
     def scan(
         self,
@@ -205,7 +211,7 @@ class CTRNNCell(nn.Module):
         drive = affine(self.b_hidden.unsqueeze(-2), x, self.w_in).reshape(*ens, n_b, steps, -1)
         reset = None if is_init is None else is_init.reshape(*ens, n_b, steps, 1)
         # Eq. 10 as u(t+1) = offset + decay * u(t) + gain * y(t).
-        rate = (-self.log_tau.unsqueeze(-2)).exp() * self.dt  # dt / tau
+        rate = self.dt / self.tau.unsqueeze(-2)
         decay = 1.0 - rate
         gain = rate * self.psi.unsqueeze(-2)
         offset = -0.5 * gain
@@ -266,5 +272,5 @@ class CTRNNCell(nn.Module):
         return (
             f"input_size={self.input_size}, hidden_size={self.hidden_size}, "
             f"context_size={self.context_size}, output_size={self.output_size}, "
-            f"feedback={self.feedback}, learn_tau={isinstance(self.log_tau, nn.Parameter)}"
+            f"feedback={self.feedback}, learn_tau={self.learn_tau}"
         )
