@@ -70,6 +70,17 @@ def _train(module, key, td):
     return run
 
 
+def _train_fused(cell, td):
+    """The loss's training path: the cell's scan with the hand-written BPTT."""
+    x, u0 = td["observation"], torch.zeros(BATCH, cell.state_size)
+
+    def run():
+        out, ctx, _ = cell.scan(x, u0, fused=True)
+        (out.sum() + ctx.sum()).backward()
+
+    return run
+
+
 def _best(runs: dict, calls: int, rounds: int) -> dict:
     """Best-of-``rounds`` seconds per call of each function, rounds interleaved."""
     for run in runs.values():
@@ -96,12 +107,15 @@ def main() -> None:
     step_td, trial_td = _step_inputs(), _trial_inputs()
     step = _best({name: _step(m, k, step_td) for name, (m, k) in modules.items()}, 500, args.rounds)
     train = _best({name: _train(m, k, trial_td) for name, (m, k) in modules.items()}, 5, args.rounds)
+    fused = _best({"ctrnn": _train_fused(modules["ctrnn"][0].cell, trial_td), "gru": _train(*modules["gru"], trial_td)},
+                  5, args.rounds)
     print(f"CTRNNModule(1, {HIDDEN}, 3, 3) vs GRUModule(1, {HIDDEN}); torch {torch.__version__}, "
           f"{args.threads} thread(s), best of {args.rounds} interleaved rounds")
     print(f"{'':44} {'CTRNN':>10} {'GRU':>10} {'ratio':>7} {'target':>7}")
     for label, best, unit, scale, target in (
         ("(a) step mode, batch 1 [us/call]", step, "us", 1e6, 1.0),
         (f"(b) recurrent fwd+bwd, {BATCH} x {STEPS} [ms/call]", train, "ms", 1e3, 2.0),
+        ("(c) as (b), the loss's fused BPTT [ms/call]", fused, "ms", 1e3, 2.0),
     ):
         ratio = best["ctrnn"] / best["gru"]
         print(f"{label:44} {best['ctrnn'] * scale:>10.1f} {best['gru'] * scale:>10.1f} {ratio:>7.2f} "
