@@ -41,15 +41,12 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def parse_assignments(items: list[str]) -> dict[str, list]:
-    """``["phi=20,50", "lr=0.01"]`` -> {"phi": [20, 50], "lr": [0.01]}."""
-    out = {}
-    for item in items:
-        name, sep, values = item.partition("=")
-        if not sep:
-            raise SystemExit(f"expected NAME=VALUE[,VALUE...], got {item!r}")
-        out[name] = [_value(v) for v in values.split(",")]
-    return out
+def split_assignment(item: str) -> tuple[str, str]:
+    """``"phi=20"`` -> ("phi", "20")."""
+    name, sep, value = item.partition("=")
+    if not sep:
+        raise SystemExit(f"expected NAME=VALUE, got {item!r}")
+    return name, value
 
 
 def _value(text: str):
@@ -78,13 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    changes = {k: v[0] for k, v in parse_assignments(args.set).items()}
+    # --set tau=[5,1,1,5,5,5] takes one value; --sweep phi=20,50 a comma-separated list.
+    changes = {name: _value(value) for name, value in map(split_assignment, args.set)}
     if args.no_context:
         changes["context_size"] = 0
     if args.full_observation:
         changes["full_observation"] = True
     config = PRESETS[args.preset].replace(**changes)
-    grid = parse_assignments(args.sweep)
+    grid = {name: [_value(v) for v in value.split(",")] for name, value in map(split_assignment, args.sweep)}
     settings = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] or [{}]
     seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
     learner_seeds = [s for _ in settings for s in seeds]

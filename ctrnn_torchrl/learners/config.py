@@ -28,7 +28,7 @@ class LearnerConfig:
 
     hidden_size: int = 10
     context_size: int = 3
-    tau: float = 5.0
+    tau: float | list[float] = 5.0  # one value, or one per output then context unit
     psi: float = 10.0
     learn_tau: bool = False
     tau_value: float = 10.0
@@ -63,7 +63,9 @@ class LearnerConfig:
             raise ValueError(f"failure_penalty_steps must be >= 0, got {self.failure_penalty_steps}.")
         if self.context_size < 0:
             raise ValueError(f"context_size must be >= 0, got {self.context_size}.")
-        for name in ("tau", "psi", "tau_value", "phi", "lr", "noise_correlation"):
+        if not min(self.tau if isinstance(self.tau, (list, tuple)) else [self.tau]) > 0:
+            raise ValueError(f"tau must be positive, got {self.tau}.")
+        for name in ("psi", "tau_value", "phi", "lr", "noise_correlation"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if not 0 < self.threshold_ratio <= 1:
