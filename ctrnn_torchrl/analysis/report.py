@@ -98,7 +98,7 @@ class LearnerRecord:
 
     def metrics(self) -> dict:
         """The ``metrics.json`` of SPEC §4."""
-        _, trial = self.key_trial()
+        label, trial = self.key_trial()
         mask = trial.get("mask")
         n = int(mask.sum())
         vmax, step = value_max(trial.get("state_value").squeeze(-1), mask)
@@ -122,7 +122,7 @@ class LearnerRecord:
             "value_max_theta_deg": float(torch.rad2deg(trial.get(("next", "truth", "theta"))[step]).squeeze()),
             "value_max_theta_dot_deg": float(torch.rad2deg(trial.get(("next", "truth", "theta_dot"))[step]).squeeze()),
             "context_speed_corr": [_finite(c) for c in corr],
-            "analysed_trial": self.key_trial()[0],
+            "analysed_trial": label,
             "wall_s": self.wall_s,
             "collect_s": self.collect_s,
             "train_s": self.train_s,

@@ -125,7 +125,7 @@ class BatchedLearners:
         self.module = modules[0]
         self.noise = TrialOUNoise(config.max_steps, (n,), correlation_steps=config.noise_correlation, low=low, high=high)
         self.policy = TensorDictSequential(
-            self.module, ActorCriticHead(0, value_index, action_index, low=low, high=high), self.noise
+            self.module, ActorCriticHead(0, value_index, action_index, prediction_size=obs_size, low=low, high=high), self.noise
         )
         self.env.append_transform(self.module.make_tensordict_primer())
         self.loss = CTRNNActorCriticLoss(

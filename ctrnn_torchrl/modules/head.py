@@ -18,6 +18,8 @@ class ActorCriticHead(TensorDictModuleBase):
     Args:
         prediction_index, value_index, action_index: the output units
             (``prediction_index=None`` writes no prediction).
+        prediction_size: the units of the prediction from ``prediction_index``
+            (the observation's size, as :class:`~ctrnn_torchrl.objectives.CTRNNActorCriticLoss` reads them).
         low, high: the action range (default -2, 2 N·m).
 
     Keyword Args:
@@ -38,6 +40,7 @@ class ActorCriticHead(TensorDictModuleBase):
         value_index: int = 1,
         action_index: int = 2,
         *,
+        prediction_size: int = 1,
         low: float = -2.0,
         high: float = 2.0,
         in_key: NestedKey = "ctrnn_output",
@@ -48,9 +51,10 @@ class ActorCriticHead(TensorDictModuleBase):
         super().__init__()
         if not high > low:
             raise ValueError(f"high must exceed low, got [{low}, {high}].")
-        self.indices = {value_key: value_index, action_key: action_index}
+        # key -> (first unit, number of units)
+        self.indices = {value_key: (value_index, 1), action_key: (action_index, 1)}
         if prediction_index is not None:
-            self.indices[prediction_key] = prediction_index
+            self.indices[prediction_key] = (prediction_index, prediction_size)
         self.action_key = action_key
         self.low, self.high = low, high
         self.in_keys = [in_key]
@@ -58,7 +62,7 @@ class ActorCriticHead(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = tensordict.get(self.in_keys[0])
-        for key, idx in self.indices.items():
-            unit = out[..., idx : idx + 1]
+        for key, (idx, size) in self.indices.items():
+            unit = out[..., idx : idx + size]
             tensordict.set(key, self.low + (self.high - self.low) * unit if key == self.action_key else unit)
         return tensordict
