@@ -41,6 +41,18 @@ def test_learning_changes_the_policy_and_the_database_fills():
     assert learners.buffers[0].trials_offered == 4
 
 
+def test_learning_rate_decays_to_lr_end_then_stays():
+    learners = BatchedLearners([0], SMALL.replace(lr=0.01, lr_end=0.002, lr_decay_trials=4))
+    lrs = []
+    for _ in range(6):
+        learners.run_trial()
+        lrs.append(learners.optimizer.param_groups[0]["lr"])
+    assert lrs == pytest.approx([0.008, 0.006, 0.004, 0.002, 0.002, 0.002])
+    constant = BatchedLearners([0], SMALL)
+    constant.run_trial()
+    assert constant.optimizer.param_groups[0]["lr"] == pytest.approx(SMALL.lr)
+
+
 def test_bad_settings_raise():
     with pytest.raises(ValueError, match="only"):
         BatchedLearners([0], SMALL, [{"lr": 0.1}])
@@ -48,6 +60,8 @@ def test_bad_settings_raise():
         BatchedLearners([0, 1], SMALL, [{}])
     with pytest.raises(ValueError, match="threshold_ratio"):
         LearnerConfig(threshold_ratio=1.5)
+    with pytest.raises(ValueError, match="lr_end"):
+        LearnerConfig(lr=0.01, lr_end=0.1)
     with pytest.raises(ValueError, match="unknown"):
         SMALL.replace(nonsense=1)
 
@@ -55,7 +69,8 @@ def test_bad_settings_raise():
 def _recipe(out, *extra):
     return [
         sys.executable, str(ROOT / "recipes" / "pendulum_swingup.py"), "--seeds", "0-1", "--max-trials", "6",
-        "--out", str(out), "--threads", "1", "--set", "epochs=2", "train_trials=3", *extra,
+        "--out", str(out), "--threads", "1", "--set", "epochs=2", "train_trials=3",
+        "lr_end=0.004", "lr_decay_trials=4", *extra,
     ]
 
 

@@ -144,6 +144,11 @@ class BatchedLearners:
             ensemble_params=self.params,
         )
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
+        # Stepped once a trial; a constant factor 1 unless lr_end is set.
+        self.scheduler = torch.optim.lr_scheduler.LinearLR(
+            self.optimizer, start_factor=1.0, end_factor=(config.lr_end or config.lr) / config.lr,
+            total_iters=config.lr_decay_trials,
+        )
         self.buffers = [
             ConsolidationReplayBuffer(
                 capacity=config.capacity, ratio=config.threshold_ratio, window=config.threshold_window,
@@ -212,6 +217,7 @@ class BatchedLearners:
             stored[k] = bool(buf.last_stored.any())
         t1 = time.perf_counter()
         losses = self.train()
+        self.scheduler.step()
         t2 = time.perf_counter()
         self.trial += 1
         reward = rollout.get(("next", "reward")).squeeze(-1)
@@ -233,11 +239,12 @@ class BatchedLearners:
         return rollout
 
     def state_dict(self) -> dict:
-        """Everything a resumed run needs: weights, Adam state, databases, noise streams, trial count."""
+        """Everything a resumed run needs: weights, Adam and lr-schedule state, databases, noise streams, trial count."""
         return {
             "trial": self.trial,
             "params": self.params.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
             "buffers": [b.state_dict() for b in self.buffers],
             "generators": [g.get_state() for g in self.generators],
             "seeds": self.seeds,
@@ -251,6 +258,7 @@ class BatchedLearners:
         self.trial = state["trial"]
         self.params.load_state_dict(state["params"])
         self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
         for b, s in zip(self.buffers, state["buffers"]):
             b.load_state_dict(s)
         for g, s in zip(self.generators, state["generators"]):

@@ -21,7 +21,10 @@ class LearnerConfig:
     (``threshold_window=None``, the paper) or the last ``threshold_window``.
     Training (Sec. 2.3): ``epochs`` Adam steps per trial at ``lr`` on the
     ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals
-    or the most ``"recent"`` (all of them while there are fewer). A terminated
+    or the most ``"recent"`` (all of them while there are fewer). With
+    ``lr_end`` set, the learning rate decays linearly to it over
+    ``lr_decay_trials`` trials (a deviation from the paper, which states no
+    schedule: it steadies the policy once it has learnt). A terminated
     trial gets ``r = -1`` on its last ``failure_penalty_steps`` steps (Sec. 3;
     0 turns it off, for tasks where termination is not a failure).
     """
@@ -45,6 +48,8 @@ class LearnerConfig:
     threshold_window: int | None = 100
     epochs: int = 30
     lr: float = 1e-2
+    lr_end: float | None = None
+    lr_decay_trials: int = 1000
     train_trials: int = 10
     train_on: str = "best"
     capacity: int = 2000
@@ -56,7 +61,8 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         if self.train_on not in ("best", "recent"):
             raise ValueError(f"train_on must be 'best' or 'recent', got {self.train_on!r}.")
-        for name in ("hidden_size", "epochs", "train_trials", "max_steps", "capacity", "sigma_decay_trials"):
+        for name in ("hidden_size", "epochs", "train_trials", "max_steps", "capacity", "sigma_decay_trials",
+                     "lr_decay_trials"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
         if self.failure_penalty_steps < 0:
@@ -68,6 +74,8 @@ class LearnerConfig:
         for name in ("psi", "tau_value", "phi", "lr", "noise_correlation"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
+        if self.lr_end is not None and not 0 < self.lr_end <= self.lr:
+            raise ValueError(f"lr_end must lie in (0, lr={self.lr}], got {self.lr_end}.")
         if not 0 < self.threshold_ratio <= 1:
             raise ValueError(f"threshold_ratio must lie in (0, 1], got {self.threshold_ratio}.")
 
