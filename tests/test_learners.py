@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from ctrnn_torchrl.envs import make_swingup_env
 from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,6 +52,23 @@ def test_learning_rate_decays_to_lr_end_then_stays():
     constant = BatchedLearners([0], SMALL)
     constant.run_trial()
     assert constant.optimizer.param_groups[0]["lr"] == pytest.approx(SMALL.lr)
+
+
+def test_policy_of_one_learner_replays_its_noise_free_trial():
+    learners = BatchedLearners([0, 1], SMALL)
+    for _ in range(3):
+        learners.run_trial()
+    expected = learners.evaluate()[1].get(("next", "reward"))
+    policy = learners.policy_of(1)
+    env = make_swingup_env()
+    env.append_transform(policy[0].make_tensordict_primer())
+    rollout = env.rollout(120, policy, break_when_any_done=False)
+    torch.testing.assert_close(rollout.get(("next", "reward")), expected, atol=1e-4, rtol=0)
+    learners.run_trial()  # a copy: further training leaves it alone
+    torch.testing.assert_close(env.rollout(120, policy, break_when_any_done=False).get(("next", "reward")), expected,
+                               atol=1e-4, rtol=0)
+    with pytest.raises(IndexError, match="learner index 2"):
+        learners.policy_of(2)
 
 
 def test_bad_settings_raise():

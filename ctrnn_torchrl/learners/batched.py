@@ -1,6 +1,7 @@
 """Many independent swing-up learners trained together as one batched computation."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -237,6 +238,19 @@ class BatchedLearners:
         for g, s in zip(self.generators, state):
             g.set_state(s)
         return rollout
+
+    def policy_of(self, k: int) -> TensorDictSequential:
+        """Learner ``k``'s current network as a stand-alone, noise-free TorchRL policy.
+
+        A copy: training the learners further leaves it unchanged. It reads and
+        writes the same keys as the learners' policy; an env it runs in needs
+        its recurrent state, ``env.append_transform(policy[0].make_tensordict_primer())``.
+        """
+        if not 0 <= k < self.n:
+            raise IndexError(f"learner index {k} out of range for {self.n} learners.")
+        module = copy.deepcopy(self.module)
+        self.params[k].detach().to_module(module.cell, inplace=True)
+        return TensorDictSequential(module, copy.deepcopy(self.policy[1]))
 
     def state_dict(self) -> dict:
         """Everything a resumed run needs: weights, Adam and lr-schedule state, databases, noise streams, trial count."""
