@@ -57,6 +57,19 @@ def _value(text: str):
         return text
 
 
+def _values(text: str) -> list:
+    """``"20,50"`` -> [20, 50]; ``"[5,1,1,5,5,5],5"`` -> [[5, 1, 1, 5, 5, 5], 5]; ``"best,recent"`` -> the words."""
+    try:
+        return list(ast.literal_eval(f"[{text}]"))
+    except (ValueError, SyntaxError):
+        return [_value(v) for v in text.split(",")]
+
+
+def _label(value) -> str:
+    """A setting as a folder-name part: ``50.0`` -> ``50.0``, ``[5, 1]`` -> ``5-1``."""
+    return "-".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="default", help="settings (default: the best found)")
@@ -75,20 +88,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    # --set tau=[5,1,1,5,5,5] takes one value; --sweep phi=20,50 a comma-separated list.
+    # --set tau=[5,1,1,5,5,5] takes one value; --sweep phi=20,50 a comma-separated list (tau=[5,1,1,5,5,5],5 too).
     changes = {name: _value(value) for name, value in map(split_assignment, args.set)}
     if args.no_context:
         changes["context_size"] = 0
     if args.full_observation:
         changes["full_observation"] = True
     config = PRESETS[args.preset].replace(**changes)
-    grid = {name: [_value(v) for v in value.split(",")] for name, value in map(split_assignment, args.sweep)}
+    grid = {name: _values(value) for name, value in map(split_assignment, args.sweep)}
     settings = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] or [{}]
     seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
     learner_seeds = [s for _ in settings for s in seeds]
     overrides = [o for o in settings for _ in seeds]
     names = [
-        f"seed{s}" + "".join(f"_{k}{v}" for k, v in o.items()) for s, o in zip(learner_seeds, overrides)
+        f"seed{s}" + "".join(f"_{k}{_label(v)}" for k, v in o.items()) for s, o in zip(learner_seeds, overrides)
     ]
 
     out = args.out

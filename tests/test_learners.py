@@ -1,4 +1,5 @@
 """Batched learners: learner k of a batch is the single learner of the same seed; runs resume after SIGKILL."""
+import importlib.util
 import json
 import os
 import signal
@@ -22,7 +23,8 @@ def _returns(learners, trials):
 
 
 def test_learner_k_of_a_batch_equals_a_single_run():
-    settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3}, {"phi": 50.0}]
+    settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2},
+                {"phi": 50.0}]
     batched = _returns(BatchedLearners([0, 1, 2], SMALL, settings), 10)
     single = _returns(BatchedLearners([1], SMALL, settings[1:2]), 10)
     torch.testing.assert_close(batched[1], single[0], atol=1e-4, rtol=0)
@@ -82,6 +84,16 @@ def test_bad_settings_raise():
         LearnerConfig(lr=0.01, lr_end=0.1)
     with pytest.raises(ValueError, match="unknown"):
         SMALL.replace(nonsense=1)
+
+
+def test_recipe_sweeps_parse_lists_and_words():
+    spec = importlib.util.spec_from_file_location("swingup_recipe", ROOT / "recipes" / "pendulum_swingup.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    assert recipe._values("20,50") == [20, 50]
+    assert recipe._values("[5,1,1,5,5,5],5.0") == [[5, 1, 1, 5, 5, 5], 5.0]
+    assert recipe._values("best,recent") == ["best", "recent"]
+    assert recipe._label([5, 1, 1]) == "5-1-1"
 
 
 def _recipe(out, *extra):

@@ -53,7 +53,7 @@ class BatchedLearners:
         seeds: one seed per learner (initial weights and noise stream).
         config: the shared settings.
         overrides: optional per-learner settings, one dict per learner, for the
-            plain-number fields in :data:`~ctrnn_torchrl.learners.config.PER_LEARNER`.
+            fields in :data:`~ctrnn_torchrl.learners.config.PER_LEARNER`.
 
     Keyword Args:
         env_factory: ``env_factory(n)`` returns the env of ``n`` batched tasks, a
@@ -181,10 +181,9 @@ class BatchedLearners:
 
     def _training_batch(self) -> TensorDictBase:
         """Each learner's chosen stored trials, padded (mask false) to one width: ``[N, K, T]``."""
-        cfg = self.config
-        k = cfg.train_trials
         parts = []
-        for buf in self.buffers:
+        for buf, cfg in zip(self.buffers, self.configs):
+            k = cfg.train_trials
             parts.append(buf.best(k) if cfg.train_on == "best" else buf.all_trials()[-k:])
         width = max(p.shape[0] for p in parts)
         padded = []

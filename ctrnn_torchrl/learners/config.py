@@ -87,8 +87,8 @@ class LearnerConfig:
         return dataclasses.replace(self, **changes)
 
 
-# Settings that are plain numbers and may differ between the learners of one batch.
-PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "psi")
+# Settings that may differ between the learners of one batch (tau: one value or one per unit).
+PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "psi", "tau", "train_trials")
 
 PRESETS: dict[str, LearnerConfig] = {
     # Every reading as close to the paper as it allows: the all-time 80% rule,
