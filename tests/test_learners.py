@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from ctrnn_torchrl.analysis.report import LearnerRecord, write_summary
 from ctrnn_torchrl.envs import make_swingup_env
 from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
 
@@ -84,6 +85,22 @@ def test_bad_settings_raise():
         LearnerConfig(lr=0.01, lr_end=0.1)
     with pytest.raises(ValueError, match="unknown"):
         SMALL.replace(nonsense=1)
+
+
+def test_summary_has_a_row_per_setting_of_a_sweep(tmp_path):
+    seeds, settings = [0, 1], [{"phi": 20.0}, {"phi": 80.0}]
+    learners = BatchedLearners(seeds * 2, SMALL, [o for o in settings for _ in seeds])
+    records = [LearnerRecord(f"seed{s}_phi{o['phi']}", s, c) for s, o, c in
+               zip(seeds * 2, [o for o in settings for _ in seeds], learners.configs)]
+    for trial in range(2):
+        result = learners.run_trial()
+        for k, rec in enumerate(records):
+            rec.record(trial, result, k, 1.0, collect_s=0.1, train_s=0.1)
+    records[1].success_trial, records[1].success_trial_total = 2, 2  # as if seed 1 at phi 20 had held
+    text = write_summary(records, tmp_path / "summary.md")
+    assert "| phi20.0 | 1/2 | 2 | 2 |" in text
+    assert "| phi80.0 | 0/2 | - | - |" in text
+    assert (tmp_path / "summary.md").read_text() == text
 
 
 def test_recipe_sweeps_parse_lists_and_words():

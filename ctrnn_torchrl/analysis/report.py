@@ -164,7 +164,45 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
         )
     n_ok = sum(r.success for r in records)
     text = "\n".join(rows) + f"\n\nSuccess: {n_ok} of {len(records)} learners held the pendulum upright.\n"
+    groups: dict[str, list[LearnerRecord]] = {}
+    for rec in records:
+        groups.setdefault(_setting(rec), []).append(rec)
+    if len(groups) > 1:
+        text += "\n" + _by_setting(groups)
     if config is not None:
         text += f"\nConfig: `{dataclasses.asdict(config)}`\n"
     Path(path).write_text(text)
     return text
+
+
+def _setting(record: LearnerRecord) -> str:
+    """A learner's name without its seed: ``seed3_phi50.0`` -> ``phi50.0``."""
+    prefix = f"seed{record.seed}"
+    rest = record.name[len(prefix):].lstrip("_") if record.name.startswith(prefix) else record.name
+    return rest or "-"
+
+
+def _median(values: list[float]) -> str:
+    return f"{torch.tensor(values, dtype=torch.float64).median().item():.0f}" if values else "-"
+
+
+def _by_setting(groups: dict[str, list[LearnerRecord]]) -> str:
+    """One row per setting of a sweep, over its seeds."""
+    rows = [
+        "| setting | held | success_trial (stored), median | trials to hold, median | best return, median "
+        "| max abs context r on holds, median |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, recs in groups.items():
+        held = [r for r in recs if r.success]
+        best = torch.tensor([r.best_return for r in recs], dtype=torch.float64).median().item()
+        corr = []
+        for r in held:
+            c = [abs(x) for x in r.metrics()["context_speed_corr"] if x is not None]
+            corr.extend([max(c)] if c else [])
+        rows.append(
+            f"| {name} | {len(held)}/{len(recs)} | {_median([r.success_trial for r in held])} "
+            f"| {_median([r.success_trial_total for r in held])} | {best:.1f} "
+            f"| {f'{torch.tensor(corr).median().item():.2f}' if corr else '-'} |"
+        )
+    return "\n".join(rows) + "\n"
