@@ -24,7 +24,8 @@ def _returns(learners, trials):
 
 
 def test_learner_k_of_a_batch_equals_a_single_run():
-    settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2},
+    settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2,
+                                   "sigma_decay_trials": 3},
                 {"phi": 50.0}]
     batched = _returns(BatchedLearners([0, 1, 2], SMALL, settings), 10)
     single = _returns(BatchedLearners([1], SMALL, settings[1:2]), 10)

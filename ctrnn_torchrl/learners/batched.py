@@ -160,10 +160,11 @@ class BatchedLearners:
         # Noise streams apart from the weight initialisation, one per learner.
         self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
+        self.sigma_decay_trials = per("sigma_decay_trials")
 
     def sigma(self, trial: int) -> torch.Tensor:
         """Each learner's exploration std (output units) at ``trial``."""
-        frac = min(trial / self.config.sigma_decay_trials, 1.0)
+        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
         return self.sigma_start + frac * (self.sigma_end - self.sigma_start)
 
     @torch.no_grad()

@@ -88,7 +88,7 @@ class LearnerConfig:
 
 
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
-PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "psi", "tau", "train_trials")
+PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "train_trials")
 
 PRESETS: dict[str, LearnerConfig] = {
     # Every reading as close to the paper as it allows: the all-time 80% rule,
