@@ -75,6 +75,18 @@ def test_policy_of_one_learner_replays_its_noise_free_trial():
         learners.policy_of(2)
 
 
+def test_reward_power_shapes_what_is_learnt_not_what_is_reported():
+    learners = BatchedLearners([0, 1], SMALL, [{}, {"reward_power": 3.0}])
+    result = learners.run_trial()
+    rollout = result["rollout"]
+    reward, shaped = rollout.get(("next", "reward")), rollout.get(("next", "train_reward"))
+    torch.testing.assert_close(shaped[0], reward[0])
+    torch.testing.assert_close(shaped[1], reward[1] ** 3)  # no over-rotation in a first trial
+    assert result["returns"][1] == pytest.approx(float(reward[1].sum()), rel=1e-5)
+    stored = learners.buffers[1].all_trials()
+    assert stored["total_reward"][0, 0, 0] == pytest.approx(float((reward[1] ** 3).sum()), rel=1e-5)
+
+
 def test_bad_settings_raise():
     with pytest.raises(ValueError, match="only"):
         BatchedLearners([0], SMALL, [{"lr": 0.1}])

@@ -22,6 +22,9 @@ from .config import PER_LEARNER, LearnerConfig
 
 __all__ = ["BatchedLearners"]
 
+# The reward the learners train on: the task's (``"reward"``, what is reported) shaped by ``reward_power``.
+TRAIN_REWARD = "train_reward"
+
 # What a stored trial keeps: what the loss reads, plus the true state for the figures (where the env has it).
 TRIAL_KEYS = (
     "observation",
@@ -30,13 +33,14 @@ TRIAL_KEYS = (
     "ctrnn_context",
     ("next", "observation"),
     ("next", "reward"),
+    ("next", TRAIN_REWARD),
     ("next", "terminated"),
     ("next", "truth", "theta"),
     ("next", "truth", "theta_dot"),
 )
 
 # What the loss reads of a stored trial.
-LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", "reward"), "mask", "state_value")
+LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", TRAIN_REWARD), "mask", "state_value")
 
 
 class BatchedLearners:
@@ -144,6 +148,7 @@ class BatchedLearners:
             action_index=action_index,
             ensemble_params=self.params,
         )
+        self.loss.set_keys(reward=TRAIN_REWARD)
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
         # Stepped once a trial; a constant factor 1 unless lr_end is set.
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
@@ -153,7 +158,7 @@ class BatchedLearners:
         self.buffers = [
             ConsolidationReplayBuffer(
                 capacity=config.capacity, ratio=config.threshold_ratio, window=config.threshold_window,
-                max_steps=config.max_steps,
+                max_steps=config.max_steps, reward_key=("next", TRAIN_REWARD),
             )
             for _ in range(n)
         ]
@@ -161,6 +166,7 @@ class BatchedLearners:
         self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
         self.sigma_decay_trials = per("sigma_decay_trials")
+        self.reward_power = per("reward_power")
 
     def sigma(self, trial: int) -> torch.Tensor:
         """Each learner's exploration std (output units) at ``trial``."""
@@ -174,11 +180,15 @@ class BatchedLearners:
         self.noise.resample(torch.as_tensor(sigma) * (high - low), self.generators)  # output -> action units
         with self.params.to_module(self.module.cell):
             rollout = self.env.rollout(self.config.max_steps, self.policy, break_when_any_done=False)
+        reward = rollout.get(("next", "reward"))
+        power = self.reward_power.view(-1, *[1] * (reward.dim() - 1))
+        rollout.set(("next", TRAIN_REWARD), reward.clamp(min=0) ** power)
         rollout = rollout.select(*TRIAL_KEYS, strict=False)
         rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
-        if not self.config.failure_penalty_steps:
-            return rollout
-        return apply_failure_penalty(rollout, steps=self.config.failure_penalty_steps)  # Sec. 3
+        steps = self.config.failure_penalty_steps
+        for key in ("reward", TRAIN_REWARD) if steps else ():
+            rollout = apply_failure_penalty(rollout, steps=steps, reward_key=("next", key))  # Sec. 3
+        return rollout
 
     def _training_batch(self) -> TensorDictBase:
         """Each learner's chosen stored trials, padded (mask false) to one width: ``[N, K, T]``."""

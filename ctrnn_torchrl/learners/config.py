@@ -27,6 +27,11 @@ class LearnerConfig:
     schedule: it steadies the policy once it has learnt). A terminated
     trial gets ``r = -1`` on its last ``failure_penalty_steps`` steps (Sec. 3;
     0 turns it off, for tasks where termination is not a failure).
+    ``reward_power`` p != 1 (a deviation from the paper) trains on ``r ** p``
+    (rewards in ``[0, 1]``, before the failure penalty): the database ranks
+    trials and the TD error learns from it, while returns, holds and every
+    reported number stay on the paper's reward. Upright (r = 1) keeps its
+    value and a pendulum hovering 25 degrees off (r = 0.91) loses more.
     """
 
     hidden_size: int = 10
@@ -54,6 +59,7 @@ class LearnerConfig:
     train_on: str = "best"
     capacity: int = 2000
     failure_penalty_steps: int = 5
+    reward_power: float = 1.0
     full_observation: bool = False
     max_steps: int = 120
     integrator: str = "rk4"
@@ -71,7 +77,7 @@ class LearnerConfig:
             raise ValueError(f"context_size must be >= 0, got {self.context_size}.")
         if not min(self.tau if isinstance(self.tau, (list, tuple)) else [self.tau]) > 0:
             raise ValueError(f"tau must be positive, got {self.tau}.")
-        for name in ("psi", "tau_value", "phi", "lr", "noise_correlation"):
+        for name in ("psi", "tau_value", "phi", "lr", "noise_correlation", "reward_power"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if self.lr_end is not None and not 0 < self.lr_end <= self.lr:
@@ -88,7 +94,8 @@ class LearnerConfig:
 
 
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
-PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "train_trials")
+PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "train_trials",
+               "reward_power")
 
 PRESETS: dict[str, LearnerConfig] = {
     # Every reading as close to the paper as it allows: the all-time 80% rule,
