@@ -87,6 +87,17 @@ def test_reward_power_shapes_what_is_learnt_not_what_is_reported():
     assert stored["total_reward"][0, 0, 0] == pytest.approx(float((reward[1] ** 3).sum()), rel=1e-5)
 
 
+def test_train_latest_adds_the_trial_just_collected():
+    learners = BatchedLearners([0, 1], SMALL.replace(train_latest=True))
+    for _ in range(6):
+        result = learners.run_trial()
+    batch = learners._training_batch(result["rollout"])
+    assert batch.shape == (2, min(SMALL.train_trials, max(map(len, learners.buffers))) + 1, 120)
+    last = [len(b) if len(b) < SMALL.train_trials else SMALL.train_trials for b in learners.buffers]
+    for k in range(2):
+        torch.testing.assert_close(batch[k, last[k]]["action"], result["rollout"][k]["action"])
+
+
 def test_bad_settings_raise():
     with pytest.raises(ValueError, match="only"):
         BatchedLearners([0], SMALL, [{"lr": 0.1}])

@@ -190,16 +190,16 @@ class BatchedLearners:
             rollout = apply_failure_penalty(rollout, steps=steps, reward_key=("next", key))  # Sec. 3
         return rollout
 
-    def _training_batch(self) -> TensorDictBase:
-        """Each learner's chosen stored trials, padded (mask false) to one width: ``[N, K, T]``."""
+    def _training_batch(self, latest: TensorDictBase | None = None) -> TensorDictBase:
+        """Each learner's chosen stored trials (and ``latest``), padded (mask false) to one width: ``[N, K, T]``."""
         parts = []
-        for buf, cfg in zip(self.buffers, self.configs):
-            k = cfg.train_trials
-            parts.append(buf.best(k) if cfg.train_on == "best" else buf.all_trials()[-k:])
+        for k, (buf, cfg) in enumerate(zip(self.buffers, self.configs)):
+            chosen = buf.best(cfg.train_trials) if cfg.train_on == "best" else buf.all_trials()[-cfg.train_trials :]
+            chosen = chosen.select(*LOSS_KEYS)
+            parts.append(chosen if latest is None else torch.cat([chosen, latest[k : k + 1].select(*LOSS_KEYS)], 0))
         width = max(p.shape[0] for p in parts)
         padded = []
         for p in parts:
-            p = p.select(*LOSS_KEYS)
             if p.shape[0] < width:
                 pad = p[:1].expand(width - p.shape[0], p.shape[1]).clone()
                 pad.set("mask", torch.zeros_like(pad.get("mask")))
@@ -207,9 +207,9 @@ class BatchedLearners:
             padded.append(p)
         return torch.stack(padded, 0)
 
-    def train(self) -> dict:
-        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials."""
-        batch = self._training_batch()
+    def train(self, latest: TensorDictBase | None = None) -> dict:
+        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials (and its ``latest`` one)."""
+        batch = self._training_batch(latest)
         for _ in range(self.config.epochs):
             out = self.loss(batch)
             total = out["loss_prediction"] + out["loss_value"] + out["loss_action"]
@@ -227,7 +227,7 @@ class BatchedLearners:
             buf.extend(rollout[k : k + 1])
             stored[k] = bool(buf.last_stored.any())
         t1 = time.perf_counter()
-        losses = self.train()
+        losses = self.train(rollout if self.config.train_latest else None)
         self.scheduler.step()
         t2 = time.perf_counter()
         self.trial += 1

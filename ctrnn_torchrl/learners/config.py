@@ -21,7 +21,10 @@ class LearnerConfig:
     (``threshold_window=None``, the paper) or the last ``threshold_window``.
     Training (Sec. 2.3): ``epochs`` Adam steps per trial at ``lr`` on the
     ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals
-    or the most ``"recent"`` (all of them while there are fewer). With
+    or the most ``"recent"`` (all of them while there are fewer), plus, with
+    ``train_latest`` (a deviation from the paper, which trains on the database
+    only), the trial just collected, stored or not: on it Eq. 13's gate
+    ``sigma(phi r_hat)`` grades the policy's own noisy actions. With
     ``lr_end`` set, the learning rate decays linearly to it over
     ``lr_decay_trials`` trials (a deviation from the paper, which states no
     schedule: it steadies the policy once it has learnt). A terminated
@@ -57,6 +60,7 @@ class LearnerConfig:
     lr_decay_trials: int = 1000
     train_trials: int = 10
     train_on: str = "best"
+    train_latest: bool = False
     capacity: int = 2000
     failure_penalty_steps: int = 5
     reward_power: float = 1.0
