@@ -98,6 +98,15 @@ def test_train_latest_adds_the_trial_just_collected():
         torch.testing.assert_close(batch[k, last[k]]["action"], result["rollout"][k]["action"])
 
 
+def test_tau_feedback_sets_the_value_and_action_units_alone():
+    config = LearnerConfig(tau=5.0, tau_feedback=1.0)
+    assert config.unit_tau(1) == [5.0, 1.0, 1.0, 5.0, 5.0, 5.0]
+    assert config.unit_tau(2) == [5.0, 5.0, 1.0, 1.0, 5.0, 5.0, 5.0]
+    assert LearnerConfig(tau=[5, 1, 1, 5, 5, 5], tau_feedback=None).unit_tau(1) == [5, 1, 1, 5, 5, 5]
+    learners = BatchedLearners([0], SMALL.replace(tau_feedback=1.0))
+    torch.testing.assert_close(learners.params["log_tau"][0].exp(), torch.tensor([5.0, 1.0, 1.0, 5.0, 5.0, 5.0]))
+
+
 def test_bad_settings_raise():
     with pytest.raises(ValueError, match="only"):
         BatchedLearners([0], SMALL, [{"lr": 0.1}])
@@ -105,6 +114,8 @@ def test_bad_settings_raise():
         BatchedLearners([0, 1], SMALL, [{}])
     with pytest.raises(ValueError, match="threshold_ratio"):
         LearnerConfig(threshold_ratio=1.5)
+    with pytest.raises(ValueError, match="tau_feedback"):
+        LearnerConfig(tau=[5.0] * 6, tau_feedback=1.0)
     with pytest.raises(ValueError, match="lr_end"):
         LearnerConfig(lr=0.01, lr_end=0.1)
     with pytest.raises(ValueError, match="unknown"):

@@ -122,7 +122,7 @@ class BatchedLearners:
             torch.manual_seed(seed)
             modules.append(
                 CTRNNModule(
-                    obs_size, cfg.hidden_size, cfg.context_size, obs_size + 2, tau=cfg.tau,
+                    obs_size, cfg.hidden_size, cfg.context_size, obs_size + 2, tau=cfg.unit_tau(obs_size),
                     learn_tau=cfg.learn_tau, psi=cfg.psi, feedback=(value_index, action_index),
                 )
             )

@@ -12,7 +12,9 @@ class LearnerConfig:
     """Every knob of the swing-up learner; the paper leaves most unstated (SPEC §2).
 
     Network (Sec. 2.2, 3): ``hidden_size``, ``context_size``, ``tau``, ``psi``,
-    ``learn_tau``. TD and actor (Eqs. 5, 12, 13): ``tau_value``, ``phi``,
+    ``learn_tau``; ``tau_feedback`` gives the value and action output units
+    (the ones fed back as inputs) a time constant of their own (a deviation:
+    the paper has one tau for all output and context units). TD and actor (Eqs. 5, 12, 13): ``tau_value``, ``phi``,
     ``recompute_targets`` and the loss coefficients. Exploration: OU noise on
     the action output with std decaying linearly from ``sigma_start`` to
     ``sigma_end`` over ``sigma_decay_trials`` trials, in output units (``[0, 1]``
@@ -40,6 +42,7 @@ class LearnerConfig:
     hidden_size: int = 10
     context_size: int = 3
     tau: float | list[float] = 5.0  # one value, or one per output then context unit
+    tau_feedback: float | None = None  # the V and U units' own tau (with a one-value tau)
     psi: float = 10.0
     learn_tau: bool = False
     tau_value: float = 10.0
@@ -81,6 +84,11 @@ class LearnerConfig:
             raise ValueError(f"context_size must be >= 0, got {self.context_size}.")
         if not min(self.tau if isinstance(self.tau, (list, tuple)) else [self.tau]) > 0:
             raise ValueError(f"tau must be positive, got {self.tau}.")
+        if self.tau_feedback is not None and (isinstance(self.tau, (list, tuple)) or not self.tau_feedback > 0):
+            raise ValueError(
+                f"tau_feedback must be positive and goes with a one-value tau, got tau_feedback={self.tau_feedback}, "
+                f"tau={self.tau}."
+            )
         for name in ("psi", "tau_value", "phi", "lr", "noise_correlation", "reward_power"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
@@ -88,6 +96,13 @@ class LearnerConfig:
             raise ValueError(f"lr_end must lie in (0, lr={self.lr}], got {self.lr_end}.")
         if not 0 < self.threshold_ratio <= 1:
             raise ValueError(f"threshold_ratio must lie in (0, 1], got {self.threshold_ratio}.")
+
+    def unit_tau(self, observation_size: int) -> list[float]:
+        """Each unit's tau: the predicted observation, V, U, then the context units."""
+        if isinstance(self.tau, (list, tuple)):
+            return [float(t) for t in self.tau]
+        feedback = self.tau if self.tau_feedback is None else self.tau_feedback
+        return [self.tau] * observation_size + [feedback] * 2 + [self.tau] * self.context_size
 
     def replace(self, **changes) -> "LearnerConfig":
         """A copy with ``changes`` applied (unknown names raise)."""
@@ -98,8 +113,10 @@ class LearnerConfig:
 
 
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
-PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "train_trials",
-               "reward_power")
+PER_LEARNER = (
+    "phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
+    "train_trials", "reward_power",
+)
 
 PRESETS: dict[str, LearnerConfig] = {
     # Every reading as close to the paper as it allows: the all-time 80% rule,
@@ -112,6 +129,8 @@ PRESETS: dict[str, LearnerConfig] = {
         train_on="recent",
         train_trials=64,
     ),
-    # The best settings found (see README and the reproduction notes).
-    "default": LearnerConfig(),
+    # The best settings found (README, "Results"): the value and action units
+    # without leak (tau 1; the paper has 5 for every output and context unit),
+    # noise decaying to 0.02, the learning rate to 1e-3.
+    "default": LearnerConfig(tau_feedback=1.0, sigma_end=0.02, lr_end=1e-3),
 }
