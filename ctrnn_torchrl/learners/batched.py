@@ -182,7 +182,7 @@ class BatchedLearners:
             rollout = self.env.rollout(self.config.max_steps, self.policy, break_when_any_done=False)
         reward = rollout.get(("next", "reward"))
         power = self.reward_power.view(-1, *[1] * (reward.dim() - 1))
-        rollout.set(("next", TRAIN_REWARD), reward.clamp(min=0) ** power)
+        rollout.set(("next", TRAIN_REWARD), torch.where(power == 1, reward, reward.clamp(min=0) ** power))
         rollout = rollout.select(*TRIAL_KEYS, strict=False)
         rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
         steps = self.config.failure_penalty_steps

@@ -14,8 +14,9 @@ class LearnerConfig:
     Network (Sec. 2.2, 3): ``hidden_size``, ``context_size``, ``tau``, ``psi``,
     ``learn_tau``; ``tau_feedback`` gives the value and action output units
     (the ones fed back as inputs) a time constant of their own (a deviation:
-    the paper has one tau for all output and context units). TD and actor (Eqs. 5, 12, 13): ``tau_value``, ``phi``,
-    ``recompute_targets`` and the loss coefficients. Exploration: OU noise on
+    the paper has one tau for all output and context units). TD and actor
+    (Eqs. 5, 12, 13): ``tau_value``, ``phi``, ``recompute_targets`` and the
+    loss coefficients. Exploration: OU noise on
     the action output with std decaying linearly from ``sigma_start`` to
     ``sigma_end`` over ``sigma_decay_trials`` trials, in output units (``[0, 1]``
     spans the torque range). Database (Sec. 2.4): a trial is stored if its total
