@@ -5,6 +5,7 @@ import dataclasses
 import json
 import math
 import os
+import statistics
 from pathlib import Path
 
 import torch
@@ -183,7 +184,7 @@ def _setting(record: LearnerRecord) -> str:
 
 
 def _median(values: list[float]) -> str:
-    return f"{torch.tensor(values, dtype=torch.float64).median().item():.0f}" if values else "-"
+    return f"{statistics.median(values):.0f}" if values else "-"
 
 
 def _by_setting(groups: dict[str, list[LearnerRecord]]) -> str:
@@ -195,7 +196,7 @@ def _by_setting(groups: dict[str, list[LearnerRecord]]) -> str:
     ]
     for name, recs in groups.items():
         held = [r for r in recs if r.success]
-        best = torch.tensor([r.best_return for r in recs], dtype=torch.float64).median().item()
+        best = statistics.median(r.best_return for r in recs)
         corr = []
         for r in held:
             c = [abs(x) for x in r.metrics()["context_speed_corr"] if x is not None]
@@ -203,6 +204,6 @@ def _by_setting(groups: dict[str, list[LearnerRecord]]) -> str:
         rows.append(
             f"| {name} | {len(held)}/{len(recs)} | {_median([r.success_trial for r in held])} "
             f"| {_median([r.success_trial_total for r in held])} | {best:.1f} "
-            f"| {f'{torch.tensor(corr).median().item():.2f}' if corr else '-'} |"
+            f"| {f'{statistics.median(corr):.2f}' if corr else '-'} |"
         )
     return "\n".join(rows) + "\n"
