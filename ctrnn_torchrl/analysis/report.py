@@ -154,20 +154,19 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
         "| max abs context r | V_max | wall s |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    groups: dict[str, list[tuple[LearnerRecord, float]]] = {}
     for rec in records:
         m = rec.metrics()
-        corr = [abs(c) for c in m["context_speed_corr"] if c is not None]
+        corr = _max_abs_corr(m)
+        groups.setdefault(_setting(rec), []).append((rec, corr))
         rows.append(
             f"| {rec.name} | {'yes' if rec.success else 'no'} | {m['success_trial'] or '-'} "
             f"| {m['success_trial_total'] or '-'} | {m['trials_total']} | {'yes' if m['eval_success'] else 'no'} "
-            f"| {m['best_return']:.1f} | {max(corr) if corr else float('nan'):.2f} | {m['value_max']:.2f} "
+            f"| {m['best_return']:.1f} | {corr:.2f} | {m['value_max']:.2f} "
             f"| {m['wall_s']:.0f} |"
         )
     n_ok = sum(r.success for r in records)
     text = "\n".join(rows) + f"\n\nSuccess: {n_ok} of {len(records)} learners held the pendulum upright.\n"
-    groups: dict[str, list[LearnerRecord]] = {}
-    for rec in records:
-        groups.setdefault(_setting(rec), []).append(rec)
     if len(groups) > 1:
         text += "\n" + _by_setting(groups)
     if config is not None:
@@ -187,22 +186,25 @@ def _median(values: list[float]) -> str:
     return f"{statistics.median(values):.0f}" if values else "-"
 
 
-def _by_setting(groups: dict[str, list[LearnerRecord]]) -> str:
-    """One row per setting of a sweep, over its seeds."""
+def _max_abs_corr(metrics: dict) -> float:
+    """The largest |r| of a context unit with the true speed (NaN without context)."""
+    corr = [abs(c) for c in metrics["context_speed_corr"] if c is not None]
+    return max(corr) if corr else float("nan")
+
+
+def _by_setting(groups: dict[str, list[tuple[LearnerRecord, float]]]) -> str:
+    """One row per setting of a sweep, over its seeds (each learner with its :func:`_max_abs_corr`)."""
     rows = [
         "| setting | held | success_trial (stored), median | trials to hold, median | best return, median "
         "| max abs context r on holds, median |",
         "|---|---|---|---|---|---|",
     ]
-    for name, recs in groups.items():
-        held = [r for r in recs if r.success]
-        best = statistics.median(r.best_return for r in recs)
-        corr = []
-        for r in held:
-            c = [abs(x) for x in r.metrics()["context_speed_corr"] if x is not None]
-            corr.extend([max(c)] if c else [])
+    for name, pairs in groups.items():
+        held = [r for r, _ in pairs if r.success]
+        best = statistics.median(r.best_return for r, _ in pairs)
+        corr = [c for r, c in pairs if r.success and not math.isnan(c)]
         rows.append(
-            f"| {name} | {len(held)}/{len(recs)} | {_median([r.success_trial for r in held])} "
+            f"| {name} | {len(held)}/{len(pairs)} | {_median([r.success_trial for r in held])} "
             f"| {_median([r.success_trial_total for r in held])} | {best:.1f} "
             f"| {f'{statistics.median(corr):.2f}' if corr else '-'} |"
         )
