@@ -119,11 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     loggers = [CSVLogger(exp_name=name, log_dir=str(out / "logs")) for name in names]
 
     start = time.perf_counter() - wall0
-    bar = tqdm(range(learners.trial, args.max_trials), initial=learners.trial, total=args.max_trials, desc="trial")
-    for trial in bar:
+    # One update a step: trials_per_update trials per learner (the last update may pass --max-trials).
+    bar = tqdm(initial=learners.trial, total=args.max_trials, desc="trial")
+    while learners.trial < args.max_trials:
         if args.until_hold and all(r.success_trial_total is not None for r in records):
             break
         t0 = time.perf_counter()
+        trial = learners.trial
         result = learners.run_trial()
         wall = time.perf_counter() - start
         for k, rec in enumerate(records):
@@ -131,11 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         learners.save(ckpt, {"records": records, "wall_s": wall})
         for k, (logger, rec) in enumerate(zip(loggers, records)):
             for key, value in rec.scalars().items():
-                logger.log_scalar(key, value, step=trial)
+                logger.log_scalar(key, value, step=learners.trial - 1)
         best = max(records, key=lambda r: r.best_return)
+        bar.update(learners.trial - trial)
         bar.set_postfix(ret=f"{float(result['returns'].max()):.1f}", stored=records[0].trials_stored,
                         best=f"{best.best_return:.1f}", holds=sum(r.success for r in records),
-                        s_per_trial=f"{time.perf_counter() - t0:.2f}")
+                        s_per_update=f"{time.perf_counter() - t0:.2f}")
+    bar.close()
 
     evaluation = learners.evaluate()
     for k, rec in enumerate(records):

@@ -98,6 +98,31 @@ def test_train_latest_adds_the_trial_just_collected():
         torch.testing.assert_close(batch[k, last[k]]["action"], result["rollout"][k]["action"])
 
 
+def test_trials_per_update_runs_k_trials_per_learner_then_trains_once():
+    learners = BatchedLearners([0, 1], SMALL.replace(trials_per_update=3, lr_end=0.004, lr_decay_trials=6))
+    first = learners.params.clone()
+    result = learners.run_trial()
+    assert learners.trial == 3
+    assert result["returns"].shape == result["stored"].shape == result["holds"].shape == (2, 3)
+    assert result["rollout"].shape == (2, 3, 120)
+    actions = result["rollout"].get("action")
+    assert (actions[:, 0] - actions[:, 1]).abs().max() > 1e-3  # independent noise
+    for k, buf in enumerate(learners.buffers):
+        assert buf.trials_offered == 3
+        assert len(buf) == int(result["stored"][k].sum()) >= 1
+    assert (learners.params["w_out"] - first["w_out"]).abs().max() > 1e-3
+    # the schedules count trials: 3 of the 6 from lr 0.01 to 0.004
+    assert learners.optimizer.param_groups[0]["lr"] == pytest.approx(0.007)
+    # the same network in all K: noise-free, they are one trial
+    noise_free = learners.collect(0.0).get(("next", "reward"))
+    torch.testing.assert_close(noise_free[:, 1], noise_free[:, 0])
+    assert learners.evaluate().shape == (2, 120)
+    record = LearnerRecord("seed1", 1, learners.configs[1])
+    record.record(0, result, 1, 1.0, collect_s=0.1, train_s=0.1)
+    assert record.returns == pytest.approx(result["returns"][1].tolist())
+    assert record.stored == result["stored"][1].tolist()
+
+
 def test_tau_feedback_sets_the_value_and_action_units_alone():
     config = LearnerConfig(tau=5.0, tau_feedback=1.0)
     assert config.unit_tau(1) == [5.0, 1.0, 1.0, 5.0, 5.0, 5.0]
@@ -154,6 +179,14 @@ def _recipe(out, *extra):
         "--out", str(out), "--threads", "1", "--set", "epochs=2", "train_trials=3",
         "lr_end=0.004", "lr_decay_trials=4", *extra,
     ]
+
+
+def test_recipe_with_trials_per_update_records_every_trial(tmp_path):
+    out = tmp_path / "k3"
+    subprocess.run(_recipe(out, "trials_per_update=3"), check=True, capture_output=True, timeout=600)
+    metrics = json.loads((out / "seed1" / "metrics.json").read_text())
+    assert metrics["trials_total"] == len(metrics["returns"]) == len(metrics["stored"]) == 6
+    assert metrics["config"]["trials_per_update"] == 3
 
 
 def test_a_killed_run_resumes_without_losing_or_repeating_a_trial(tmp_path):

@@ -486,3 +486,27 @@ def test_collector_carries_the_state_across_steps_and_resets_it_per_trial():
 def test_docstring_examples(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_trial_noise_draws_each_learners_trials_from_its_own_generator():
+    from ctrnn_torchrl.modules import TrialOUNoise
+
+    def gens():
+        return [torch.Generator().manual_seed(s) for s in (0, 1)]
+
+    noise = TrialOUNoise(50, (2, 3), correlation_steps=5.0)
+    noise.resample(torch.tensor([0.1, 0.4]), gens())
+    assert noise.noise.shape == (2, 3, 50)
+    assert (noise.noise[0, 0] - noise.noise[0, 1]).abs().max() > 1e-3  # a learner's trials differ
+    again = TrialOUNoise(50, (2, 3), correlation_steps=5.0)
+    again.resample(torch.tensor([0.1, 0.4]), gens())
+    torch.testing.assert_close(again.noise, noise.noise)  # repeatable from the seeds
+    # learner 1's draws do not depend on learner 0's sigma
+    other = TrialOUNoise(50, (2, 3), correlation_steps=5.0)
+    other.resample(torch.tensor([0.3, 0.4]), gens())
+    torch.testing.assert_close(other.noise[1], noise.noise[1])
+    with pytest.raises(ValueError, match=r"one generator per entry of the first batch dim \(2"):
+        noise.resample(0.1, gens()[:1])
+    single = TrialOUNoise(50, ())
+    single.resample(torch.tensor(0.2), gens()[:1])
+    assert single.noise.shape == (50,)

@@ -51,18 +51,29 @@ class LearnerRecord:
         return sum(self.stored)
 
     def record(self, trial: int, result: dict, k: int, wall: float, *, collect_s: float, train_s: float) -> None:
-        """Adds learner ``k``'s part of one :meth:`BatchedLearners.run_trial` result."""
-        ret = float(result["returns"][k])
+        """Adds learner ``k``'s part of one :meth:`BatchedLearners.run_trial` result.
+
+        ``trial`` is the index of its first trial (a result holds ``K`` trials
+        per learner with ``trials_per_update``, ``[N, K]``).
+        """
+        returns, stored, holds = (result[key][k].reshape(-1) for key in ("returns", "stored", "holds"))
+        rollouts = result["rollout"][k]
+        rollouts = rollouts.unsqueeze(0) if rollouts.ndim == 1 else rollouts
+        for j in range(returns.shape[0]):
+            self._record_one(trial + j, float(returns[j]), bool(stored[j]), bool(holds[j]), rollouts[j])
+        self.wall_s, self.collect_s, self.train_s = wall, self.collect_s + collect_s, self.train_s + train_s
+
+    def _record_one(self, trial: int, ret: float, stored: bool, hold: bool, rollout: TensorDictBase) -> None:
         self.returns.append(ret)
-        self.stored.append(bool(result["stored"][k]))
-        rollout = result["rollout"][k].clone()
+        self.stored.append(stored)
+        rollout = rollout.clone()
         n_stored = self.trials_stored
         if self.stored[-1] and n_stored in (5, 30):
             self.snapshots[f"stored trial {n_stored}"] = rollout
         if not self.success:
             if ret > self.best_return:
                 self.snapshots["best before hold"] = rollout
-            if bool(result["holds"][k]):
+            if hold:
                 self.success_trial, self.success_trial_total = n_stored, trial + 1
                 self.snapshots["first hold"] = rollout
             else:
@@ -70,7 +81,6 @@ class LearnerRecord:
         if self.success:
             self.snapshots.pop("last trial", None)
         self.best_return = max(self.best_return, ret)
-        self.wall_s, self.collect_s, self.train_s = wall, self.collect_s + collect_s, self.train_s + train_s
 
     def scalars(self) -> dict[str, float]:
         """The latest trial's scalars, for a TorchRL logger."""

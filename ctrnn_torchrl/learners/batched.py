@@ -52,6 +52,8 @@ class BatchedLearners:
     weights (``TensorDict.from_modules`` + ``to_module``: plain batched
     matmuls, no ``vmap``), and one loss pass. Learner ``k`` sees exactly what a
     single learner with the same seed and settings would (up to float rounding).
+    With ``config.trials_per_update`` K > 1, the pendulum's batch is ``(N, K)``:
+    each learner runs K trials at once, then trains once.
 
     Args:
         seeds: one seed per learner (initial weights and noise stream).
@@ -63,7 +65,8 @@ class BatchedLearners:
         env_factory: ``env_factory(n)`` returns the env of ``n`` batched tasks, a
             TorchRL env with an ``"observation"`` key, a ``StepCounter`` and an
             ``InitTracker``, rewards in about ``[0, 1]`` (V is a sigmoid unit) and
-            a bounded action spec. Default: :func:`~ctrnn_torchrl.envs.make_swingup_env`
+            a bounded action spec. With ``trials_per_update`` K > 1 it is called
+            with the batch shape ``(n, K)`` instead. Default: :func:`~ctrnn_torchrl.envs.make_swingup_env`
             with the config's observation, trial length and integrator.
 
     Examples:
@@ -96,7 +99,8 @@ class BatchedLearners:
         self.config = config
         self.configs = [config.replace(**o) for o in overrides]
         self.n = n
-        self.trial = 0
+        self.trials_per_update = config.trials_per_update
+        self.trial = 0  # trials collected per learner
 
         def per(name):
             return torch.tensor([getattr(c, name) for c in self.configs], dtype=torch.float32)
@@ -106,9 +110,10 @@ class BatchedLearners:
                 make_swingup_env, full_observation=config.full_observation, max_steps=config.max_steps,
                 integrator=config.integrator,
             )
-        self.env = env_factory(n)
-        if self.env.batch_size != (n,):
-            raise ValueError(f"env_factory({n}) must return an env of batch size ({n},), got {tuple(self.env.batch_size)}.")
+        batch = (n,) if self.trials_per_update == 1 else (n, self.trials_per_update)
+        self.env = env_factory(batch[0] if len(batch) == 1 else batch)
+        if self.env.batch_size != batch:
+            raise ValueError(f"env_factory must return an env of batch size {batch}, got {tuple(self.env.batch_size)}.")
         obs_size = self.env.observation_spec["observation"].shape[-1]
         spec = self.env.action_spec
         if spec.shape[-1:] != (1,):
@@ -128,7 +133,7 @@ class BatchedLearners:
             )
         self.params = TensorDict.from_modules(*[m.cell for m in modules], as_module=True)
         self.module = modules[0]
-        self.noise = TrialOUNoise(config.max_steps, (n,), correlation_steps=config.noise_correlation, low=low, high=high)
+        self.noise = TrialOUNoise(config.max_steps, batch, correlation_steps=config.noise_correlation, low=low, high=high)
         self.policy = TensorDictSequential(
             self.module, ActorCriticHead(0, value_index, action_index, prediction_size=obs_size, low=low, high=high), self.noise
         )
@@ -175,7 +180,10 @@ class BatchedLearners:
 
     @torch.no_grad()
     def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
-        """One trial of every learner, noise std ``sigma`` (output units); adds the ``"mask"`` key."""
+        """One trial of every learner (K with ``trials_per_update``), noise std ``sigma`` (output units).
+
+        Returns the trials ``[N, T]`` (``[N, K, T]``) with a ``"mask"`` key.
+        """
         low, high = self.action_range
         self.noise.resample(torch.as_tensor(sigma) * (high - low), self.generators)  # output -> action units
         with self.params.to_module(self.module.cell):
@@ -190,13 +198,17 @@ class BatchedLearners:
             rollout = apply_failure_penalty(rollout, steps=steps, reward_key=("next", key))  # Sec. 3
         return rollout
 
+    def _own(self, trials: TensorDictBase, k: int) -> TensorDictBase:
+        """Learner ``k``'s trials of a :meth:`collect` result, as a batch of trials ``[K, T]``."""
+        return trials[k : k + 1] if self.trials_per_update == 1 else trials[k]
+
     def _training_batch(self, latest: TensorDictBase | None = None) -> TensorDictBase:
-        """Each learner's chosen stored trials (and ``latest``), padded (mask false) to one width: ``[N, K, T]``."""
+        """Each learner's chosen stored trials (and ``latest``), padded (mask false) to one width: ``[N, M, T]``."""
         parts = []
         for k, (buf, cfg) in enumerate(zip(self.buffers, self.configs)):
             chosen = buf.best(cfg.train_trials) if cfg.train_on == "best" else buf.all_trials()[-cfg.train_trials :]
             chosen = chosen.select(*LOSS_KEYS)
-            parts.append(chosen if latest is None else torch.cat([chosen, latest[k : k + 1].select(*LOSS_KEYS)], 0))
+            parts.append(chosen if latest is None else torch.cat([chosen, self._own(latest, k).select(*LOSS_KEYS)], 0))
         width = max(p.shape[0] for p in parts)
         padded = []
         for p in parts:
@@ -219,18 +231,25 @@ class BatchedLearners:
         return {k: float(v.detach()) for k, v in out.items()}
 
     def run_trial(self) -> dict:
-        """Collect -> penalise -> offer to the databases -> train, for every learner."""
+        """Collect -> penalise -> offer to the databases -> train, for every learner.
+
+        With ``trials_per_update`` K > 1, each learner collects K trials, offers
+        them to its database in turn and trains once; the per-trial results
+        (``returns``, ``stored``, ``holds``, ``rollout``) are then ``[N, K]``
+        instead of ``[N]``, and :attr:`trial` advances by K.
+        """
         t0 = time.perf_counter()
         rollout = self.collect(self.sigma(self.trial))
-        stored = torch.zeros(self.n, dtype=torch.bool)
+        stored = torch.zeros(rollout.shape[:-1], dtype=torch.bool)
         for k, buf in enumerate(self.buffers):
-            buf.extend(rollout[k : k + 1])
-            stored[k] = bool(buf.last_stored.any())
+            buf.extend(self._own(rollout, k))
+            stored[k] = buf.last_stored.reshape(stored[k].shape)
         t1 = time.perf_counter()
         losses = self.train(rollout if self.config.train_latest else None)
-        self.scheduler.step()
+        for _ in range(self.trials_per_update):  # the schedules count trials
+            self.scheduler.step()
         t2 = time.perf_counter()
-        self.trial += 1
+        self.trial += self.trials_per_update
         reward = rollout.get(("next", "reward")).squeeze(-1)
         mask = rollout.get("mask")
         returns = (reward * mask).sum(-1)
@@ -242,12 +261,12 @@ class BatchedLearners:
 
     @torch.no_grad()
     def evaluate(self) -> TensorDictBase:
-        """A noise-free trial of every learner's current network (no learning)."""
+        """A noise-free trial of every learner's current network (no learning), ``[N, T]``."""
         state = [g.get_state() for g in self.generators]
         rollout = self.collect(0.0)
         for g, s in zip(self.generators, state):
             g.set_state(s)
-        return rollout
+        return rollout if self.trials_per_update == 1 else rollout[:, 0]  # K noise-free copies of one trial
 
     def policy_of(self, k: int) -> TensorDictSequential:
         """Learner ``k``'s current network as a stand-alone, noise-free TorchRL policy.

@@ -65,6 +65,7 @@ class LearnerConfig:
     train_trials: int = 10
     train_on: str = "best"
     train_latest: bool = False
+    trials_per_update: int = 1
     capacity: int = 2000
     failure_penalty_steps: int = 5
     reward_power: float = 1.0
@@ -76,7 +77,7 @@ class LearnerConfig:
         if self.train_on not in ("best", "recent"):
             raise ValueError(f"train_on must be 'best' or 'recent', got {self.train_on!r}.")
         for name in ("hidden_size", "epochs", "train_trials", "max_steps", "capacity", "sigma_decay_trials",
-                     "lr_decay_trials"):
+                     "lr_decay_trials", "trials_per_update"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
         if self.failure_penalty_steps < 0:

@@ -20,12 +20,15 @@ class TrialOUNoise(TensorDictModuleBase):
     pendulum and OU noise with a ~5-step correlation to work. Unlike TorchRL's
     ``OrnsteinUhlenbeckProcessModule`` (global RNG, per-frame annealing), the
     whole trial's noise is drawn at :meth:`resample` from one
-    :class:`torch.Generator` per batch entry, so that each of ``N`` batched
-    learners gets exactly the noise a single learner with the same seed would.
+    :class:`torch.Generator` per entry of the first batch dim, so that each of
+    ``N`` batched learners gets exactly the noise a single learner with the
+    same seed would (with ``batch_size=(N, K)``, learner ``k``'s generator
+    draws its ``K`` trials' sequences, one after the other).
 
     Args:
         max_steps: the trial length (the noise sequence length).
-        batch_size: the env batch shape (``()`` for one env, ``(N,)`` for ``N``).
+        batch_size: the env batch shape (``()`` for one env, ``(N,)`` for ``N``,
+            ``(N, K)`` for ``K`` trials of each of ``N`` learners).
         correlation_steps: the OU correlation time in steps (default 5).
         low, high: the action bounds the noisy action is clamped to.
 
@@ -69,12 +72,19 @@ class TrialOUNoise(TensorDictModuleBase):
         self.register_buffer("noise", torch.zeros(*self.batch_size, max_steps))
 
     def resample(self, sigma: torch.Tensor | float, generators: Sequence[torch.Generator]) -> None:
-        """Draws the next trial's noise: stationary OU with std ``sigma`` (per batch entry) in action units."""
-        n = self.batch_size.numel()
-        if len(generators) != n:
-            raise ValueError(f"need one generator per batch entry ({n}), got {len(generators)}.")
+        """Draws the next trial's noise: stationary OU with std ``sigma`` in action units.
+
+        ``sigma`` is a number or one value per entry of the first batch dim;
+        ``generators`` holds one generator per entry of the first batch dim.
+        """
+        lead, rest = (self.batch_size[0], self.batch_size[1:]) if self.batch_size else (1, ())
+        if len(generators) != lead:
+            raise ValueError(
+                f"need one generator per entry of the first batch dim ({lead} of batch_size "
+                f"{tuple(self.batch_size)}), got {len(generators)}."
+            )
         steps = self.noise.shape[-1]
-        eps = torch.stack([torch.randn(steps, generator=g) for g in generators]).reshape(self.noise.shape)
+        eps = torch.stack([torch.randn(*rest, steps, generator=g) for g in generators]).reshape(self.noise.shape)
         a = self.decay
         scale = math.sqrt(1.0 - a * a)
         x = torch.empty_like(eps)
@@ -83,7 +93,7 @@ class TrialOUNoise(TensorDictModuleBase):
             x[..., t] = a * x[..., t - 1] + scale * eps[..., t]
         sigma = torch.as_tensor(sigma, dtype=x.dtype)
         if sigma.dim():
-            sigma = sigma.reshape(*self.batch_size, 1)
+            sigma = sigma.reshape(*self.batch_size[:1], *[1] * len(rest), 1)
         self.noise.copy_(x * sigma)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
