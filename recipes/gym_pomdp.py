@@ -296,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_steps is not None:
         changes["max_steps"] = args.max_steps
     config = DEFAULT_CONFIG.replace(**changes)
+    if config.trials_per_update != 1:
+        parser.error(f"trials_per_update={config.trials_per_update}: this recipe's Gymnasium envs run one trial "
+                     "per learner (batch size (num_envs,)); only 1 is supported here.")
     reward_range = args.reward_range or REWARD_RANGES.get(args.env_id)
     factory = functools.partial(
         make_gym_pomdp_env, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,

@@ -91,8 +91,11 @@ def test_recipe_smoke(tmp_path):
     assert len(list((tmp_path / "logs").rglob("*.csv"))) >= 2
 
 
-def test_recipe_cli_errors(tmp_path):
+def test_recipe_cli_errors(tmp_path, capsys):
     with pytest.raises(SystemExit, match="NAME=VALUE"):
         gym_pomdp.main(["--set", "no_such_field=1", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="expected a int"):
         gym_pomdp.main(["--set", "epochs=ten", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        gym_pomdp.main(["--set", "trials_per_update=4", "--out", str(tmp_path)])
+    assert "trials_per_update=4" in capsys.readouterr().err
