@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 reproduce: $(STAMP)
-	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 250 --until-hold --out runs/reproduce
+	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 4800 --until-hold --out runs/reproduce
 
 test: $(STAMP)
 	$(PY) -m pytest tests

@@ -71,7 +71,9 @@ ANCHOR = {
 
 #: Settings for Pendulum-v1 (200-step episodes): the library's defaults with the
 #: exploration decay fitted to a few hundred trials.
-DEFAULT_CONFIG = PRESETS["default"].replace(max_steps=200, sigma_decay_trials=300)
+# One trial per update (its Gymnasium envs are batched (num_envs,) only), schedules over its 300 trials.
+DEFAULT_CONFIG = PRESETS["default"].replace(max_steps=200, trials_per_update=1, sigma_decay_trials=300,
+                                            lr_decay_trials=1000)
 
 #: Gymnasium seeds of the noise-free evaluation starts (one start per seed, the same for every learner).
 EVAL_SEED = 1_000_000

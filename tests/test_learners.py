@@ -177,7 +177,7 @@ def _recipe(out, *extra):
     return [
         sys.executable, str(ROOT / "recipes" / "pendulum_swingup.py"), "--seeds", "0-1", "--max-trials", "6",
         "--out", str(out), "--threads", "1", "--set", "epochs=2", "train_trials=3",
-        "lr_end=0.004", "lr_decay_trials=4", *extra,
+        "lr_end=0.004", "lr_decay_trials=4", "trials_per_update=1", *extra,
     ]
 
 
@@ -189,12 +189,14 @@ def test_recipe_with_trials_per_update_records_every_trial(tmp_path):
     assert metrics["config"]["trials_per_update"] == 3
 
 
-def test_a_killed_run_resumes_without_losing_or_repeating_a_trial(tmp_path):
+@pytest.mark.parametrize("per_update", [1, 2])
+def test_a_killed_run_resumes_without_losing_or_repeating_a_trial(tmp_path, per_update):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    setting = f"trials_per_update={per_update}"
     whole = tmp_path / "whole"
-    subprocess.run(_recipe(whole), check=True, env=env, capture_output=True, timeout=600)
+    subprocess.run(_recipe(whole, setting), check=True, env=env, capture_output=True, timeout=600)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(_recipe(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(_recipe(killed, setting), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = killed / "checkpoint.pt"
     deadline = time.time() + 300
     while time.time() < deadline:
@@ -205,7 +207,7 @@ def test_a_killed_run_resumes_without_losing_or_repeating_a_trial(tmp_path):
     proc.wait()
     trials_at_kill = torch.load(ckpt, weights_only=False)["learners"]["trial"]
     assert 2 <= trials_at_kill < 6
-    subprocess.run(_recipe(killed), check=True, env=env, capture_output=True, timeout=600)
+    subprocess.run(_recipe(killed, setting), check=True, env=env, capture_output=True, timeout=600)
     for name in ("seed0", "seed1"):
         a = json.loads((whole / name / "metrics.json").read_text())
         b = json.loads((killed / name / "metrics.json").read_text())

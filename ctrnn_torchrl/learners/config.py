@@ -131,8 +131,16 @@ PRESETS: dict[str, LearnerConfig] = {
         train_on="recent",
         train_trials=64,
     ),
-    # The best settings found (README, "Results"): the value and action units
-    # without leak (tau 1; the paper has 5 for every output and context unit),
-    # noise decaying to 0.02, the learning rate to 1e-3.
-    "default": LearnerConfig(tau_feedback=1.0, sigma_end=0.02, lr_end=1e-3),
+    # The best settings found (README, "Results"): 16 trials per update, the
+    # value and action units without leak (tau 1; the paper has 5 for every
+    # output and context unit), noise decaying to 0.02 and the learning rate
+    # to 1e-3 over 800 and 1000 updates.
+    "default": LearnerConfig(
+        trials_per_update=16,
+        tau_feedback=1.0,
+        sigma_end=0.02,
+        sigma_decay_trials=12_800,
+        lr_end=1e-3,
+        lr_decay_trials=16_000,
+    ),
 }
