@@ -118,9 +118,13 @@ def test_trials_per_update_runs_k_trials_per_learner_then_trains_once():
     torch.testing.assert_close(noise_free[:, 1], noise_free[:, 0])
     assert learners.evaluate().shape == (2, 120)
     record = LearnerRecord("seed1", 1, learners.configs[1])
-    record.record(0, result, 1, 1.0, collect_s=0.1, train_s=0.1)
+    holds = torch.zeros(2, 3, dtype=torch.bool)
+    holds[1, 2] = True  # as if learner 1's third trial had held
+    record.record(0, {**result, "holds": holds}, 1, 12.5, collect_s=0.1, train_s=0.1)
     assert record.returns == pytest.approx(result["returns"][1].tolist())
     assert record.stored == result["stored"][1].tolist()
+    assert (record.success_trial_total, record.success_wall_s) == (3, 12.5)
+    assert record.success_trial == sum(record.stored)
 
 
 def test_tau_feedback_sets_the_value_and_action_units_alone():

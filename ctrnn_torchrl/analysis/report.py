@@ -35,6 +35,7 @@ class LearnerRecord:
         self.stored: list[bool] = []
         self.success_trial: int | None = None
         self.success_trial_total: int | None = None
+        self.success_wall_s: float | None = None
         self.best_return = -math.inf
         self.snapshots: dict[str, TensorDictBase] = {}
         self.wall_s = self.collect_s = self.train_s = 0.0
@@ -60,10 +61,12 @@ class LearnerRecord:
         rollouts = result["rollout"][k]
         rollouts = rollouts.unsqueeze(0) if rollouts.ndim == 1 else rollouts
         for j in range(returns.shape[0]):
-            self._record_one(trial + j, float(returns[j]), bool(stored[j]), bool(holds[j]), rollouts[j])
+            self._record_one(trial + j, float(returns[j]), bool(stored[j]), bool(holds[j]), rollouts[j], wall)
         self.wall_s, self.collect_s, self.train_s = wall, self.collect_s + collect_s, self.train_s + train_s
 
-    def _record_one(self, trial: int, ret: float, stored: bool, hold: bool, rollout: TensorDictBase) -> None:
+    def _record_one(
+        self, trial: int, ret: float, stored: bool, hold: bool, rollout: TensorDictBase, wall: float
+    ) -> None:
         self.returns.append(ret)
         self.stored.append(stored)
         rollout = rollout.clone()
@@ -75,6 +78,7 @@ class LearnerRecord:
                 self.snapshots["best before hold"] = rollout
             if hold:
                 self.success_trial, self.success_trial_total = n_stored, trial + 1
+                self.success_wall_s = wall
                 self.snapshots["first hold"] = rollout
             else:
                 self.snapshots["last trial"] = rollout
@@ -122,6 +126,7 @@ class LearnerRecord:
             "success": self.success,
             "success_trial": self.success_trial,
             "success_trial_total": self.success_trial_total,
+            "success_wall_s": self.success_wall_s,
             "trials_total": len(self.returns),
             "trials_stored": self.trials_stored,
             "eval_success": self.eval_success,
@@ -161,8 +166,8 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
     """``summary.md``: one row per learner and the success rate."""
     rows = [
         "| learner | success | success_trial (stored) | trials to hold | trials in all | eval hold | best return "
-        "| max abs context r | V_max | wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| max abs context r | V_max | wall s to hold | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[str, list[tuple[LearnerRecord, float]]] = {}
     for rec in records:
@@ -173,7 +178,7 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
             f"| {rec.name} | {'yes' if rec.success else 'no'} | {m['success_trial'] or '-'} "
             f"| {m['success_trial_total'] or '-'} | {m['trials_total']} | {'yes' if m['eval_success'] else 'no'} "
             f"| {m['best_return']:.1f} | {corr:.2f} | {m['value_max']:.2f} "
-            f"| {m['wall_s']:.0f} |"
+            f"| {_whole(m['success_wall_s'])} | {m['wall_s']:.0f} |"
         )
     n_ok = sum(r.success for r in records)
     text = "\n".join(rows) + f"\n\nSuccess: {n_ok} of {len(records)} learners held the pendulum upright.\n"
@@ -190,6 +195,10 @@ def _setting(record: LearnerRecord) -> str:
     prefix = f"seed{record.seed}"
     rest = record.name[len(prefix):].lstrip("_") if record.name.startswith(prefix) else record.name
     return rest or "-"
+
+
+def _whole(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
 
 
 def _median(values: list[float]) -> str:
