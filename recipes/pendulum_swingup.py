@@ -1,14 +1,15 @@
 """Reproduce Arie et al. (2007): a CTRNN actor-critic learns the pendulum swing-up from the angle alone.
 
-Each trial (Sec. 2.4, 3): every learner collects one 6 s trial with exploration
-noise on its action -> the failure penalty rewrites the last five rewards of an
-over-rotation -> the trial is offered to the learner's consolidation database
+Each update (Sec. 2.4, 3): every learner collects 6 s trials with exploration
+noise on its action (``trials_per_update`` of them, 16 in the default preset,
+1 in the paper's) -> the failure penalty rewrites the last five rewards of an
+over-rotation -> each trial is offered to the learner's consolidation database
 (stored if its total beats a fraction of the best) -> the CTRNN is trained by
 BPTT on stored trials with the TD-shaped teaching signals of Eqs. 12-13 -> log
 -> checkpoint. Many seeds (and settings, ``--sweep``) run as one batch.
 
     python recipes/pendulum_swingup.py --seed 0 --out runs/seed0
-    python recipes/pendulum_swingup.py --seeds 0-4 --max-trials 1500 --out runs/seeds
+    python recipes/pendulum_swingup.py --seeds 0-4 --max-trials 12800 --out runs/seeds
     python recipes/pendulum_swingup.py --seeds 0-3 --sweep phi=20,50 --out runs/sweep
 
 A run killed at any moment resumes from its last completed trial when started
@@ -75,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="default", help="settings (default: the best found)")
     parser.add_argument("--seed", type=int, default=0, help="one seed (ignored with --seeds)")
     parser.add_argument("--seeds", type=str, default=None, help="several seeds as one batch, e.g. 0-4 or 0,2,5")
-    parser.add_argument("--max-trials", type=int, default=300, help="trials per learner (default 300)")
+    parser.add_argument("--max-trials", type=int, default=8000,
+                        help="trials per learner (default 8000: 500 updates of the default preset)")
     parser.add_argument("--until-hold", action="store_true", help="stop once every learner has held the pendulum")
     parser.add_argument("--out", type=Path, default=Path("runs/swingup"), help="output folder (resumed if it holds a run)")
     parser.add_argument("--no-context", action="store_true", help="ablation: no context units")
