@@ -1,6 +1,6 @@
 """Wall time per update of N learners run as one batch, against N = 1 measured in the same run.
 
-    python benchmarks/learners.py [--trials 4] [--sizes 1 4 16 64] [--per-update 1 4] [--threads 1]
+    python benchmarks/learners.py [--trials 4] [--sizes 1 4 16 64] [--per-update 1 16] [--threads 1]
 
 Each size builds ``BatchedLearners(range(N))`` on the default preset with
 ``trials_per_update`` K for each ``--per-update`` value, warms up with one
@@ -36,7 +36,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=4)
     parser.add_argument("--sizes", type=int, nargs="*", default=[1, 4, 16, 64])
-    parser.add_argument("--per-update", type=int, nargs="*", default=[1], help="trials_per_update values")
+    parser.add_argument("--per-update", type=int, nargs="*", default=[1, 16], help="trials_per_update values")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -22,11 +22,11 @@ class LearnerConfig:
     spans the torque range). Database (Sec. 2.4): a trial is stored if its total
     exceeds ``threshold_ratio`` x the best total of past trials, all of them
     (``threshold_window=None``, the paper) or the last ``threshold_window``.
-    Training (Sec. 2.3): ``epochs`` Adam steps per trial at ``lr`` on the
+    Training (Sec. 2.3): ``epochs`` Adam steps per update at ``lr`` on the
     ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals
     or the most ``"recent"`` (all of them while there are fewer), plus, with
     ``train_latest`` (a deviation from the paper, which trains on the database
-    only), the trial just collected, stored or not: on it Eq. 13's gate
+    only), the trials just collected, stored or not: on them Eq. 13's gate
     ``sigma(phi r_hat)`` grades the policy's own noisy actions. With
     ``lr_end`` set, the learning rate decays linearly to it over
     ``lr_decay_trials`` trials (a deviation from the paper, which states no
