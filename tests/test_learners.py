@@ -191,6 +191,7 @@ def test_recipe_with_trials_per_update_records_every_trial(tmp_path):
     metrics = json.loads((out / "seed1" / "metrics.json").read_text())
     assert metrics["trials_total"] == len(metrics["returns"]) == len(metrics["stored"]) == 6
     assert metrics["config"]["trials_per_update"] == 3
+    assert 0.0 <= metrics["speed_r2"]["theta"] <= metrics["speed_r2"]["theta_context"] <= 1.0
 
 
 @pytest.mark.parametrize("per_update", [1, 2])

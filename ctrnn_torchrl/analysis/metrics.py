@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["trial_mask", "is_hold", "pearson", "value_max"]
+__all__ = ["trial_mask", "is_hold", "pearson", "linear_r2", "value_max"]
 
 
 def trial_mask(done: torch.Tensor) -> torch.Tensor:
@@ -40,6 +40,18 @@ def pearson(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     x = x - x.mean(0)
     y = y - y.mean()
     return (x * y.unsqueeze(-1)).sum(0) / (x.norm(dim=0) * y.norm())
+
+
+def linear_r2(x: torch.Tensor, y: torch.Tensor) -> float:
+    """The share of ``y``'s variance ``[T]`` that a least-squares fit on ``x`` ``[T, k]`` (plus a bias) explains.
+
+    How much of the hidden speed the network holds, spread over several units:
+    ``linear_r2(context, theta_dot)`` where no one unit's :func:`pearson` r is high.
+    """
+    x, y = x.double(), y.double()
+    design = torch.cat([x, torch.ones_like(y).unsqueeze(-1)], -1)
+    fit = design @ torch.linalg.lstsq(design, y.unsqueeze(-1)).solution
+    return 1.0 - float((y - fit.squeeze(-1)).var() / y.var())
 
 
 def value_max(value: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:

@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 
 from . import figures
-from .metrics import is_hold, pearson, value_max
+from .metrics import is_hold, linear_r2, pearson, value_max
 
 __all__ = ["LearnerRecord", "write_learner_outputs", "write_summary"]
 
@@ -120,6 +120,8 @@ class LearnerRecord:
         theta_dot = trial.get(("next", "truth", "theta_dot")).squeeze(-1)[:n]
         context = trial.get("ctrnn_context")[:n]
         corr = pearson(context, theta_dot).tolist() if context.shape[-1] else []
+        theta = trial.get(("next", "truth", "theta"))[:n]
+        r2 = {"theta": linear_r2(theta, theta_dot), "theta_context": linear_r2(torch.cat([theta, context], -1), theta_dot)}
         return {
             "name": self.name,
             "seed": self.seed,
@@ -138,6 +140,8 @@ class LearnerRecord:
             "value_max_theta_deg": float(torch.rad2deg(trial.get(("next", "truth", "theta"))[step]).squeeze()),
             "value_max_theta_dot_deg": float(torch.rad2deg(trial.get(("next", "truth", "theta_dot"))[step]).squeeze()),
             "context_speed_corr": [_finite(c) for c in corr],
+            # Linear least squares of the true speed on theta alone and on theta with the context units.
+            "speed_r2": {k: _finite(v) for k, v in r2.items()},
             "analysed_trial": label,
             "wall_s": self.wall_s,
             "collect_s": self.collect_s,
@@ -166,8 +170,8 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
     """``summary.md``: one row per learner and the success rate."""
     rows = [
         "| learner | success | success_trial (stored) | trials to hold | trials in all | eval hold | best return "
-        "| max abs context r | V_max | wall s to hold | wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| max abs context r | speed R2, theta / theta + context | V_max | wall s to hold | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[str, list[tuple[LearnerRecord, float]]] = {}
     for rec in records:
@@ -177,7 +181,8 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
         rows.append(
             f"| {rec.name} | {'yes' if rec.success else 'no'} | {m['success_trial'] or '-'} "
             f"| {m['success_trial_total'] or '-'} | {m['trials_total']} | {'yes' if m['eval_success'] else 'no'} "
-            f"| {m['best_return']:.1f} | {corr:.2f} | {m['value_max']:.2f} "
+            f"| {m['best_return']:.1f} | {corr:.2f} | {_two(m['speed_r2']['theta'])} / {_two(m['speed_r2']['theta_context'])} "
+            f"| {m['value_max']:.2f} "
             f"| {_whole(m['success_wall_s'])} | {m['wall_s']:.0f} |"
         )
     n_ok = sum(r.success for r in records)
@@ -199,6 +204,10 @@ def _setting(record: LearnerRecord) -> str:
 
 def _whole(value: float | None) -> str:
     return "-" if value is None else f"{value:.0f}"
+
+
+def _two(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
 
 
 def _median(values: list[float]) -> str:
