@@ -62,6 +62,8 @@ class LearnerRecord:
         rollouts = rollouts.unsqueeze(0) if rollouts.ndim == 1 else rollouts
         for j in range(returns.shape[0]):
             self._record_one(trial + j, float(returns[j]), bool(stored[j]), bool(holds[j]), rollouts[j], wall)
+        if not self.success:
+            self.snapshots["last trial"] = rollouts[-1].clone()
         self.wall_s, self.collect_s, self.train_s = wall, self.collect_s + collect_s, self.train_s + train_s
 
     def _record_one(
@@ -69,21 +71,17 @@ class LearnerRecord:
     ) -> None:
         self.returns.append(ret)
         self.stored.append(stored)
-        rollout = rollout.clone()
         n_stored = self.trials_stored
-        if self.stored[-1] and n_stored in (5, 30):
-            self.snapshots[f"stored trial {n_stored}"] = rollout
+        if stored and n_stored in (5, 30):
+            self.snapshots[f"stored trial {n_stored}"] = rollout.clone()
         if not self.success:
             if ret > self.best_return:
-                self.snapshots["best before hold"] = rollout
+                self.snapshots["best before hold"] = rollout.clone()
             if hold:
                 self.success_trial, self.success_trial_total = n_stored, trial + 1
                 self.success_wall_s = wall
-                self.snapshots["first hold"] = rollout
-            else:
-                self.snapshots["last trial"] = rollout
-        if self.success:
-            self.snapshots.pop("last trial", None)
+                self.snapshots["first hold"] = rollout.clone()
+                self.snapshots.pop("last trial", None)
         self.best_return = max(self.best_return, ret)
 
     def scalars(self) -> dict[str, float]:
