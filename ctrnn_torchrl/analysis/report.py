@@ -135,8 +135,8 @@ class LearnerRecord:
             "returns": self.returns,
             "stored": self.stored,
             "value_max": vmax,
-            "value_max_theta_deg": float(torch.rad2deg(trial.get(("next", "truth", "theta"))[step]).squeeze()),
-            "value_max_theta_dot_deg": float(torch.rad2deg(trial.get(("next", "truth", "theta_dot"))[step]).squeeze()),
+            "value_max_theta_deg": float(torch.rad2deg(theta[step]).squeeze()),  # step < n: value_max skips the padding
+            "value_max_theta_dot_deg": float(torch.rad2deg(theta_dot[step])),
             "context_speed_corr": [_finite(c) for c in corr],
             # Linear least squares of the true speed on theta alone and on theta with the context units.
             "speed_r2": {k: _finite(v) for k, v in r2.items()},
@@ -179,9 +179,9 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
         rows.append(
             f"| {rec.name} | {'yes' if rec.success else 'no'} | {m['success_trial'] or '-'} "
             f"| {m['success_trial_total'] or '-'} | {m['trials_total']} | {'yes' if m['eval_success'] else 'no'} "
-            f"| {m['best_return']:.1f} | {corr:.2f} | {_two(m['speed_r2']['theta'])} / {_two(m['speed_r2']['theta_context'])} "
+            f"| {m['best_return']:.1f} | {corr:.2f} | {_num(m['speed_r2']['theta'], 2)} / {_num(m['speed_r2']['theta_context'], 2)} "
             f"| {m['value_max']:.2f} "
-            f"| {_whole(m['success_wall_s'])} | {m['wall_s']:.0f} |"
+            f"| {_num(m['success_wall_s'], 0)} | {m['wall_s']:.0f} |"
         )
     n_ok = sum(r.success for r in records)
     text = "\n".join(rows) + f"\n\nSuccess: {n_ok} of {len(records)} learners held the pendulum upright.\n"
@@ -200,12 +200,8 @@ def _setting(record: LearnerRecord) -> str:
     return rest or "-"
 
 
-def _whole(value: float | None) -> str:
-    return "-" if value is None else f"{value:.0f}"
-
-
-def _two(value: float | None) -> str:
-    return "-" if value is None else f"{value:.2f}"
+def _num(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def _median(values: list[float]) -> str:
