@@ -331,3 +331,10 @@ def test_hide_observation_bad_index(indices, error, match):
     env = TransformedEnv(GymEnv("Pendulum-v1"), HideObservation(indices))
     with pytest.raises(error, match=match):
         env.observation_spec
+
+
+def test_a_step_without_an_action_names_the_key():
+    env = SwingUpPendulumEnv(batch_size=2)
+    td = env.reset()
+    with pytest.raises(KeyError, match="'action'"):
+        env.step(td)

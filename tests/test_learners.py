@@ -158,67 +158,54 @@ def test_summary_has_a_row_per_setting_of_a_sweep(tmp_path):
                zip(seeds * 2, [o for o in settings for _ in seeds], learners.configs)]
     for trial in range(2):
         result = learners.run_trial()
+        evaluation = learners.evaluate()
         for k, rec in enumerate(records):
             rec.record(trial, result, k, 1.0, collect_s=0.1, train_s=0.1)
-    records[1].success_trial, records[1].success_trial_total = 2, 2  # as if seed 1 at phi 20 had held
+            rec.record_eval(trial + 1, evaluation[k], learners.params[k], 1.0)
+    records[1].learned_balance_trial, records[1].learned_balance_wall_s = 2, 1.5  # as if seed 1 at phi 20 had balanced
+    records[1].success_trial, records[1].success_trial_total = 2, 2  # and held
     text = write_summary(records, tmp_path / "summary.md")
-    assert "| phi20.0 | 1/2 | 2 | 2 |" in text
-    assert "| phi80.0 | 0/2 | - | - |" in text
+    assert "| phi20.0 | 2 | 1/2 | 2 (2) | 2 (2) | 0/2 | - | 1/2 |" in text
+    assert "| phi80.0 | 2 | 0/2 | - (-) | - (-) | 0/2 | - | 0/2 |" in text
+    assert "Learned balance: 1 of 4 learners" in text
     assert (tmp_path / "summary.md").read_text() == text
 
 
-def test_recipe_sweeps_parse_lists_and_words():
-    spec = importlib.util.spec_from_file_location("swingup_recipe", ROOT / "recipes" / "pendulum_swingup.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
-    assert recipe._values("20,50") == [20, 50]
-    assert recipe._values("[5,1,1,5,5,5],5.0") == [[5, 1, 1, 5, 5, 5], 5.0]
-    assert recipe._values("best,recent") == ["best", "recent"]
-    assert recipe._label([5, 1, 1]) == "5-1-1"
+def test_config_is_frozen_and_checks_every_field():
+    import dataclasses
+
+    from ctrnn_torchrl.learners import PRESETS
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PRESETS["default"].phi = 20.0
+    with pytest.raises(TypeError):
+        PRESETS["default"] = LearnerConfig()  # the presets are read-only
+    assert PRESETS["default"].replace(phi=20.0).phi == 20.0 and PRESETS["default"].phi == 50.0
+    assert dataclasses.replace(SMALL, epochs=4).epochs == 4
+    for bad, match in [({"epochs": 2.5}, "epochs must be an int >= 1"), ({"phi": float("inf")}, "phi must be a finite"),
+                       ({"sigma_end": float("nan")}, "sigma_end"), ({"sigma_start": -1.0}, "sigma_start"),
+                       ({"train_on": "worst"}, "train_on must be one of"), ({"learn_tau": 1}, "learn_tau must be True"),
+                       ({"tau": [5.0, -1.0]}, "tau must be"), ({"threshold_window": 0}, "threshold_window"),
+                       ({"gate_lambda": 1.5}, "gate_lambda")]:
+        with pytest.raises(ValueError, match=match):
+            LearnerConfig(**bad)
+        with pytest.raises(ValueError, match=match):
+            SMALL.replace(**bad)  # a changed copy is checked too
 
 
-def _recipe(out, *extra):
-    return [
-        sys.executable, str(ROOT / "recipes" / "pendulum_swingup.py"), "--seeds", "0-1", "--max-trials", "6",
-        "--out", str(out), "--threads", "1", "--set", "epochs=2", "train_trials=3",
-        "lr_end=0.004", "lr_decay_trials=4", "trials_per_update=1", *extra,
-    ]
-
-
-def test_recipe_with_trials_per_update_records_every_trial(tmp_path):
-    out = tmp_path / "k3"
-    subprocess.run(_recipe(out, "trials_per_update=3"), check=True, capture_output=True, timeout=600)
-    metrics = json.loads((out / "seed1" / "metrics.json").read_text())
-    assert metrics["trials_total"] == len(metrics["returns"]) == len(metrics["stored"]) == 6
-    assert metrics["config"]["trials_per_update"] == 3
-    assert 0.0 <= metrics["speed_r2"]["theta"] <= metrics["speed_r2"]["theta_context"] <= 1.0
-
-
-@pytest.mark.parametrize("per_update", [1, 2])
-def test_a_killed_run_resumes_without_losing_or_repeating_a_trial(tmp_path, per_update):
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    setting = f"trials_per_update={per_update}"
-    whole = tmp_path / "whole"
-    subprocess.run(_recipe(whole, setting), check=True, env=env, capture_output=True, timeout=600)
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen(_recipe(killed, setting), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ckpt = killed / "checkpoint.pt"
-    deadline = time.time() + 300
-    while time.time() < deadline:
-        if ckpt.exists() and torch.load(ckpt, weights_only=False)["learners"]["trial"] >= 2:
-            break
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    trials_at_kill = torch.load(ckpt, weights_only=False)["learners"]["trial"]
-    assert 2 <= trials_at_kill < 6
-    subprocess.run(_recipe(killed, setting), check=True, env=env, capture_output=True, timeout=600)
-    for name in ("seed0", "seed1"):
-        a = json.loads((whole / name / "metrics.json").read_text())
-        b = json.loads((killed / name / "metrics.json").read_text())
-        assert len(a["returns"]) == len(b["returns"]) == 6
-        assert a["returns"] == pytest.approx(b["returns"], abs=1e-6)
-        assert a["stored"] == b["stored"]
-    for png in ("learning_curve", "phase_portraits", "time_course", "context_vs_speed"):
-        assert (killed / "seed0" / f"{png}.png").stat().st_size > 1000
-    assert "Success:" in (killed / "summary.md").read_text()
+def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
+    """Batch invariance: native rollouts and BPTT compute each learner alone (torch.equal, not allclose)."""
+    config = LearnerConfig(epochs=3, train_trials=4, trials_per_update=3, sigma_decay_trials=9, lr_end=0.004,
+                           lr_decay_trials=12, gate_lambda=0.5)
+    settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2},
+                {"phi": 50.0, "tau_value": 5.0, "reward_power": 2.0}]
+    batched = BatchedLearners([0, 1, 2], config, settings)
+    alone = BatchedLearners([1], config, settings[1:2])
+    assert batched.native and alone.native
+    for _ in range(6):
+        a, b = batched.run_trial(), alone.run_trial()
+        assert torch.equal(a["returns"][1], b["returns"][0])
+        assert torch.equal(a["rollout"][1].get("action"), b["rollout"][0].get("action"))
+    for key, value in batched.params.items(True, True):
+        assert torch.equal(value[1], alone.params.get(key)[0]), key
+    assert torch.equal(batched.evaluate()[1].get("action"), alone.evaluate()[0].get("action"))

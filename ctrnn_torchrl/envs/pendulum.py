@@ -17,6 +17,7 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from .. import _native
 from .transforms import AngleOnlyObservation
 
 __all__ = ["SwingUpPendulumEnv", "make_swingup_env"]
@@ -134,6 +135,9 @@ class SwingUpPendulumEnv(EnvBase):
         dtype: dtype of ``"theta"`` and ``"theta_dot"`` (default float32; the
             integration is float64 whatever this is).
         device: device of the output tensors (the integration runs on the CPU).
+        native: integrate in the native kernels where they are built
+            (:mod:`ctrnn_torchrl._native`; default), else in NumPy. Both are
+            float64 and take the same steps; they differ by the rounding of ``sin``.
 
     Examples:
         >>> import torch
@@ -163,6 +167,7 @@ class SwingUpPendulumEnv(EnvBase):
         batch_size: int | Sequence[int] | torch.Size | None = None,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
+        native: bool = True,
     ):
         if integrator not in _INTEGRATORS:
             raise ValueError(
@@ -186,6 +191,7 @@ class SwingUpPendulumEnv(EnvBase):
         self.integrator = integrator
         self.substeps = substeps
         self.dtype = dtype
+        self.native = bool(native)
         super().__init__(batch_size=_as_batch_size(batch_size), device=device or "cpu")
         # Eq. 14 divided by I: theta'' = a sin(theta) + b theta' + U / I.
         self._a = -0.5 * self.mass * self.gravity * self.length / self.inertia
@@ -218,8 +224,13 @@ class SwingUpPendulumEnv(EnvBase):
 
     def _torque(self, tensordict: TensorDictBase) -> np.ndarray:
         """Reads ``"action"`` as float64 numpy, checked and clipped to ``+-max_torque``."""
-        action = tensordict.get("action")
+        action = tensordict.get("action", None)
         shape = (*self.batch_size, 1)
+        if not isinstance(action, torch.Tensor):
+            raise KeyError(
+                f"{type(self).__name__}.step needs the torque under 'action' (shape {shape}); the tensordict has "
+                f"{sorted(map(str, tensordict.keys(True, True)))}."
+            )
         if action.shape != shape:
             raise ValueError(
                 f"'action' must have shape batch_size + (1,) = {shape}, "
@@ -251,8 +262,21 @@ class SwingUpPendulumEnv(EnvBase):
         )
 
     def _advance(self, drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The state after one control period under the constant ``drive = U / I``."""
+        """The state after one control period under the constant ``drive = U / I``.
+
+        In the native kernels (:mod:`ctrnn_torchrl._native`) where they are
+        built: the same float64 operations in the same order, with the C
+        library's ``sin``; else in NumPy.
+        """
         args = (self._a, self._b, self.control_period / self.substeps, self.substeps)
+        lib = _native.library() if self.native else None
+        if lib is not None:
+            theta = np.array(self._theta, dtype=np.float64, order="C")
+            omega = np.array(self._theta_dot, dtype=np.float64, order="C")
+            drive = np.ascontiguousarray(drive, dtype=np.float64)
+            lib.pendulum_advance(theta.size, theta.ctypes.data, omega.ctypes.data, drive.ctypes.data, *args,
+                                 0 if self.integrator == "rk4" else 1)
+            return theta, omega
         if self._theta.size > 1:
             return self._integrate(self._theta, self._theta_dot, drive, *args, np.sin)
         theta, theta_dot = self._integrate(

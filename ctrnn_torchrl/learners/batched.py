@@ -13,12 +13,14 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
+from .. import _native
 from ..analysis.metrics import is_hold, trial_mask
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
 from .config import PER_LEARNER, LearnerConfig
+from .rollout import cell_weights, native_rollout, swingup_kernel_env
 
 __all__ = ["BatchedLearners"]
 
@@ -68,6 +70,12 @@ class BatchedLearners:
             a bounded action spec. With ``trials_per_update`` K > 1 it is called
             with the batch shape ``(n, K)`` instead. Default: :func:`~ctrnn_torchrl.envs.make_swingup_env`
             with the config's observation, trial length and integrator.
+        native: run each rollout of the swing-up env as one call of the native
+            kernels (:mod:`ctrnn_torchrl.learners.rollout`) and BPTT in them
+            (default ``True`` where they are built and the env is one they
+            reproduce; ``False`` runs ``env.rollout`` and the torch BPTT). The
+            native paths compute each learner alone, so a learner's numbers do
+            not depend on its batch-mates.
 
     Examples:
         >>> learners = BatchedLearners([0, 1], LearnerConfig(epochs=2))
@@ -83,6 +91,7 @@ class BatchedLearners:
         overrides: Sequence[dict] | None = None,
         *,
         env_factory: Callable[[int], EnvBase] | None = None,
+        native: bool = True,
     ) -> None:
         config = config or LearnerConfig()
         n = len(seeds)
@@ -105,11 +114,13 @@ class BatchedLearners:
         def per(name):
             return torch.tensor([getattr(c, name) for c in self.configs], dtype=torch.float32)
 
+        self._default_env = env_factory is None
         if env_factory is None:
             env_factory = functools.partial(
                 make_swingup_env, full_observation=config.full_observation, max_steps=config.max_steps,
                 integrator=config.integrator,
             )
+        self._env_factory = env_factory
         batch = (n,) if self.trials_per_update == 1 else (n, self.trials_per_update)
         self.env = env_factory(batch[0] if len(batch) == 1 else batch)
         if self.env.batch_size != batch:
@@ -134,14 +145,20 @@ class BatchedLearners:
         self.params = TensorDict.from_modules(*[m.cell for m in modules], as_module=True)
         self.module = modules[0]
         self.noise = TrialOUNoise(config.max_steps, batch, correlation_steps=config.noise_correlation, low=low, high=high)
-        self.policy = TensorDictSequential(
-            self.module, ActorCriticHead(0, value_index, action_index, prediction_size=obs_size, low=low, high=high), self.noise
-        )
+        head = ActorCriticHead(0, value_index, action_index, prediction_size=obs_size, low=low, high=high)
+        self.policy = TensorDictSequential(self.module, head, self.noise)
+        self._noise_free_policy = TensorDictSequential(self.module, head)
+        self._indices = {"value_index": value_index, "action_index": action_index, "prediction_index": 0}
         self.env.append_transform(self.module.make_tensordict_primer())
+        self._kernel_env = swingup_kernel_env(self.env) if native and _native.available() else None
+        self.native = self._kernel_env is not None
+        self._eval_envs: dict[int, EnvBase] = {}
         self.loss = CTRNNActorCriticLoss(
             self.module,
             phi=per("phi"),
             tau_value=per("tau_value"),
+            gate_lambda=per("gate_lambda"),
+            gate_normalize=config.gate_normalize,
             action_low=low,
             action_high=high,
             prediction_coeff=config.prediction_coeff,
@@ -152,6 +169,7 @@ class BatchedLearners:
             value_index=value_index,
             action_index=action_index,
             ensemble_params=self.params,
+            fused=True,
         )
         self.loss.set_keys(reward=TRAIN_REWARD)
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
@@ -171,6 +189,10 @@ class BatchedLearners:
         self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
         self.sigma_decay_trials = per("sigma_decay_trials")
+        self.param_start = per("param_noise")
+        self.param_end = torch.tensor(
+            [c.param_noise if c.param_noise_end is None else c.param_noise_end for c in self.configs]
+        )
         self.reward_power = per("reward_power")
 
     def sigma(self, trial: int) -> torch.Tensor:
@@ -186,8 +208,62 @@ class BatchedLearners:
         """
         low, high = self.action_range
         self.noise.resample(torch.as_tensor(sigma) * (high - low), self.generators)  # output -> action units
+        weights = None
+        param_sigma = self.param_sigma(self.trial)
+        if bool((param_sigma > 0).any()):
+            if not self.native:
+                raise RuntimeError("param_noise needs the native rollout (the swing-up env and a C compiler).")
+            weights = self._perturbed_weights(param_sigma)
+        rollout = self._rollout(self.env, self._kernel_env, self.config.max_steps, self.policy, self.noise.noise,
+                                weights=weights)
+        return self._trials(rollout)
+
+    def param_sigma(self, trial: int) -> torch.Tensor:
+        """Each learner's std of the per-trial weight perturbation (``param_noise``) at ``trial``."""
+        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
+        return self.param_start + frac * (self.param_end - self.param_start)
+
+    def _perturbed_weights(self, param_sigma: torch.Tensor) -> list[torch.Tensor]:
+        """One perturbed copy of each learner's network per trial, ``[N * K, ...]`` (state-dependent exploration).
+
+        Learner ``k``'s perturbations come from its own generator, after its action noise.
+        """
         with self.params.to_module(self.module.cell):
-            rollout = self.env.rollout(self.config.max_steps, self.policy, break_when_any_done=False)
+            base = cell_weights(self.module.cell)
+        k = self.trials_per_update
+        scope = self.config.param_noise_scope
+        action = self._indices["action_index"]
+        out = []
+        for i, w in enumerate(base):
+            w = w.unsqueeze(1).expand(self.n, k, *w.shape[1:]).clone()  # [N, K, ...]
+            if i < 5 and (scope == "all" or (i >= 3)):
+                eps = torch.stack([torch.randn(k, *w.shape[2:], generator=g) for g in self.generators])
+                eps = eps * param_sigma.view(-1, *[1] * (eps.dim() - 1))
+                if scope == "action":
+                    keep = torch.zeros(w.shape[-1], dtype=eps.dtype)
+                    keep[action] = 1.0
+                    eps = eps * keep
+                w = w + eps
+            out.append(w.reshape(self.n * k, *w.shape[2:]).contiguous())
+        return out
+
+    def _rollout(self, env, spec, steps, policy, noise, weights=None) -> TensorDictBase:
+        """``env.rollout(steps, policy)`` with every learner's network, or the same in one native call."""
+        with self.params.to_module(self.module.cell):
+            if spec is not None:
+                low, high = self.action_range
+                module, head = self.module, self.policy[1]
+                keys = {
+                    "observation": module.in_keys[0], "state": module.in_keys[1], "output": module.out_keys[0],
+                    "context": module.out_keys[1] if len(module.out_keys) == 3 else None,
+                    "prediction": "predicted_observation", "value": "state_value", "action": head.action_key,
+                }
+                return native_rollout(spec, module.cell, steps, noise, weights, action_low=low, action_high=high,
+                                      keys=keys, **self._indices)
+            return env.rollout(steps, policy, break_when_any_done=False)
+
+    def _trials(self, rollout: TensorDictBase) -> TensorDictBase:
+        """A rollout as stored trials: the reward trained on, the kept keys, the mask, the failure penalty."""
         reward = rollout.get(("next", "reward"))
         power = self.reward_power.view(-1, *[1] * (reward.dim() - 1))
         rollout.set(("next", TRAIN_REWARD), torch.where(power == 1, reward, reward.clamp(min=0) ** power))
@@ -260,13 +336,44 @@ class BatchedLearners:
         }
 
     @torch.no_grad()
-    def evaluate(self) -> TensorDictBase:
-        """A noise-free trial of every learner's current network (no learning), ``[N, T]``."""
-        state = [g.get_state() for g in self.generators]
-        rollout = self.collect(0.0)
-        for g, s in zip(self.generators, state):
-            g.set_state(s)
-        return rollout if self.trials_per_update == 1 else rollout[:, 0]  # K noise-free copies of one trial
+    def evaluate(self, steps: int | None = None) -> TensorDictBase:
+        """A noise-free trial of every learner's current network from rest (no learning), ``[N, T]``.
+
+        One trial per learner (one batched rollout of ``N`` pendulums, whatever
+        ``trials_per_update`` is). ``steps`` (default ``config.max_steps``) sets
+        its length: e.g. 400 steps (20 s) for the robust balance test. A longer
+        trial than the config's needs the default swing-up env (or the native path).
+        """
+        steps = self.config.max_steps if steps is None else int(steps)
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}.")
+        spec = None
+        if self.native:
+            spec = {**self._kernel_env, "batch_size": (self.n,), "max_steps": steps}
+            noise = torch.zeros(self.n, 1)
+            env = None
+        else:
+            env = self._eval_env(steps)
+            noise = None
+        rollout = self._rollout(env, spec, steps, self._noise_free_policy, noise)
+        return self._trials(rollout)
+
+    def _eval_env(self, steps: int) -> EnvBase:
+        """The env of ``N`` pendulums, one per learner, for :meth:`evaluate` (built once per length)."""
+        if steps not in self._eval_envs:
+            if self._default_env:
+                env = make_swingup_env(self.n, full_observation=self.config.full_observation, max_steps=steps,
+                                       integrator=self.config.integrator)
+            elif steps == self.config.max_steps:
+                env = self._env_factory(self.n)
+            else:
+                raise ValueError(
+                    f"a noise-free trial of {steps} steps needs the default swing-up env; the env_factory's "
+                    f"trials have config.max_steps={self.config.max_steps} steps."
+                )
+            env.append_transform(self.module.make_tensordict_primer())
+            self._eval_envs[steps] = env
+        return self._eval_envs[steps]
 
     def policy_of(self, k: int) -> TensorDictSequential:
         """Learner ``k``'s current network as a stand-alone, noise-free TorchRL policy.
@@ -279,6 +386,12 @@ class BatchedLearners:
             raise IndexError(f"learner index {k} out of range for {self.n} learners.")
         module = copy.deepcopy(self.module)
         self.params[k].detach().to_module(module.cell, inplace=True)
+        return TensorDictSequential(module, copy.deepcopy(self.policy[1]))
+
+    def policy_from(self, params: TensorDictBase) -> TensorDictSequential:
+        """A stand-alone, noise-free policy with one learner's parameters ``params`` (e.g. ``self.params[k].clone()``)."""
+        module = copy.deepcopy(self.module)
+        params.detach().to_module(module.cell, inplace=True)
         return TensorDictSequential(module, copy.deepcopy(self.policy[1]))
 
     def state_dict(self) -> dict:

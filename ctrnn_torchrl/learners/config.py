@@ -4,10 +4,74 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import math
+from types import MappingProxyType
+
 __all__ = ["LearnerConfig", "PRESETS", "PER_LEARNER"]
 
+# What each field takes: ("int", low), ("float", low, low_inclusive) for finite numbers, ("bool",),
+# ("choice", values), ("opt", rule) for None or the rule, ("tau",) for a positive number or a list of them.
+_RULES = {
+    "hidden_size": ("int", 1), "context_size": ("int", 0), "tau": ("tau",), "tau_feedback": ("opt", ("float", 0, False)),
+    "psi": ("float", 0, False), "learn_tau": ("bool",), "tau_value": ("float", 0, False), "phi": ("float", 0, False),
+    "gate_lambda": ("float", 0, True, 1), "gate_normalize": ("bool",), "recompute_targets": ("bool",),
+    "prediction_coeff": ("float", 0, True), "value_coeff": ("float", 0, True), "action_coeff": ("float", 0, True),
+    "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True), "sigma_decay_trials": ("int", 1),
+    "noise_correlation": ("float", 0, False), "param_noise": ("float", 0, True),
+    "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
+    "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
+    "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
+    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent")), "train_latest": ("bool",),
+    "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
+    "reward_power": ("float", 0, False), "full_observation": ("bool",), "max_steps": ("int", 1),
+    "integrator": ("choice", ("rk4", "euler")),
+}
 
-@dataclass
+
+def _describe(rule) -> str:
+    kind = rule[0]
+    if kind == "int":
+        return f"an int >= {rule[1]}"
+    if kind == "float":
+        bound = f"{'>=' if rule[2] else '>'} {rule[1]}"
+        upper = f" and <= {rule[3]}" if len(rule) > 3 else ""
+        return f"a finite number {bound}{upper}"
+    if kind == "bool":
+        return "True or False"
+    if kind == "choice":
+        return "one of " + ", ".join(repr(c) for c in rule[1])
+    if kind == "opt":
+        return f"None or {_describe(rule[1])}"
+    return "a positive finite number or a list of them"
+
+
+def _ok(rule, value) -> bool:
+    kind = rule[0]
+    if kind == "int":
+        return isinstance(value, int) and not isinstance(value, bool) and value >= rule[1]
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        above = value >= rule[1] if rule[2] else value > rule[1]
+        return above and (len(rule) < 4 or value <= rule[3])
+    if kind == "bool":
+        return isinstance(value, bool)
+    if kind == "choice":
+        return value in rule[1]
+    if kind == "opt":
+        return value is None or _ok(rule[1], value)
+    values = list(value) if isinstance(value, (list, tuple)) else [value]
+    return bool(values) and all(_ok(("float", 0, False), v) for v in values)
+
+
+def _check(name: str, value) -> None:
+    rule = _RULES.get(name)
+    if rule is not None and not _ok(rule, value):
+        raise ValueError(f"{name} must be {_describe(rule)}, got {value!r}.")
+
+
+
+@dataclass(frozen=True)
 class LearnerConfig:
     """Every knob of the swing-up learner; the paper leaves most unstated (SPEC §2).
 
@@ -38,6 +102,19 @@ class LearnerConfig:
     trials and the TD error learns from it, while returns, holds and every
     reported number stay on the paper's reward. Upright (r = 1) keeps its
     value and a pendulum hovering 25 degrees off (r = 0.91) loses more.
+
+    The config is frozen and checks every field (type and range) when it is
+    made: ``config.replace(phi=20.0)`` (or :func:`dataclasses.replace`) makes
+    a changed, checked copy, and the :data:`PRESETS` cannot be changed in place.
+
+    Examples:
+        >>> cfg = PRESETS["default"].replace(phi=20.0)
+        >>> cfg.phi, PRESETS["default"].phi
+        (20.0, 50.0)
+        >>> LearnerConfig(epochs=2.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: epochs must be an int >= 1, got 2.5.
     """
 
     hidden_size: int = 10
@@ -48,6 +125,8 @@ class LearnerConfig:
     learn_tau: bool = False
     tau_value: float = 10.0
     phi: float = 50.0
+    gate_lambda: float = 0.0
+    gate_normalize: bool = False
     recompute_targets: bool = True
     prediction_coeff: float = 1.0
     value_coeff: float = 1.0
@@ -56,6 +135,9 @@ class LearnerConfig:
     sigma_end: float = 0.05
     sigma_decay_trials: int = 800
     noise_correlation: float = 5.0
+    param_noise: float = 0.0
+    param_noise_end: float | None = None
+    param_noise_scope: str = "action"
     threshold_ratio: float = 0.8
     threshold_window: int | None = 100
     epochs: int = 30
@@ -73,31 +155,21 @@ class LearnerConfig:
     max_steps: int = 120
     integrator: str = "rk4"
 
+
     def __post_init__(self) -> None:
-        if self.train_on not in ("best", "recent"):
-            raise ValueError(f"train_on must be 'best' or 'recent', got {self.train_on!r}.")
-        for name in ("hidden_size", "epochs", "train_trials", "max_steps", "capacity", "sigma_decay_trials",
-                     "lr_decay_trials", "trials_per_update"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
-        if self.failure_penalty_steps < 0:
-            raise ValueError(f"failure_penalty_steps must be >= 0, got {self.failure_penalty_steps}.")
-        if self.context_size < 0:
-            raise ValueError(f"context_size must be >= 0, got {self.context_size}.")
-        if not min(self.tau if isinstance(self.tau, (list, tuple)) else [self.tau]) > 0:
-            raise ValueError(f"tau must be positive, got {self.tau}.")
-        if self.tau_feedback is not None and (isinstance(self.tau, (list, tuple)) or not self.tau_feedback > 0):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "tau" and isinstance(value, list):
+                object.__setattr__(self, "tau", tuple(value))  # frozen all the way down
+            _check(f.name, getattr(self, f.name))
+        if isinstance(self.tau, tuple) and self.tau_feedback is not None:
             raise ValueError(
-                f"tau_feedback must be positive and goes with a one-value tau, got tau_feedback={self.tau_feedback}, "
-                f"tau={self.tau}."
+                f"tau_feedback goes with a one-value tau, got tau_feedback={self.tau_feedback}, tau={list(self.tau)}."
             )
-        for name in ("psi", "tau_value", "phi", "lr", "noise_correlation", "reward_power"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
-        if self.lr_end is not None and not 0 < self.lr_end <= self.lr:
+        if self.lr_end is not None and not self.lr_end <= self.lr:
             raise ValueError(f"lr_end must lie in (0, lr={self.lr}], got {self.lr_end}.")
-        if not 0 < self.threshold_ratio <= 1:
-            raise ValueError(f"threshold_ratio must lie in (0, 1], got {self.threshold_ratio}.")
+        if isinstance(self.tau, tuple) and self.learn_tau and min(self.tau) <= 1.0:
+            raise ValueError(f"a learnt tau must start above dt=1, got tau={list(self.tau)}.")
 
     def unit_tau(self, observation_size: int) -> list[float]:
         """Each unit's tau: the predicted observation, V, U, then the context units."""
@@ -117,10 +189,10 @@ class LearnerConfig:
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
 PER_LEARNER = (
     "phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
-    "train_trials", "reward_power",
+    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda",
 )
 
-PRESETS: dict[str, LearnerConfig] = {
+_PRESETS: dict[str, LearnerConfig] = {
     # Every reading as close to the paper as it allows: the all-time 80% rule,
     # one noise level, equal loss weights, training on all stored trials.
     "paper": LearnerConfig(
@@ -144,3 +216,10 @@ PRESETS: dict[str, LearnerConfig] = {
         lr_decay_trials=16_000,
     ),
 }
+
+#: The named presets (read-only: ``PRESETS["default"].replace(...)`` makes a changed copy).
+PRESETS = MappingProxyType(_PRESETS)
+
+_missing = {f.name for f in dataclasses.fields(LearnerConfig)} ^ set(_RULES)
+if _missing:  # every field is checked: a new field needs its rule
+    raise RuntimeError(f"LearnerConfig fields without a rule in _RULES (or rules without a field): {sorted(_missing)}")

@@ -7,7 +7,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from .fused import fused_scan_states
+from .. import _native
+from .fused import fused_scan_states, native_scan
 
 __all__ = ["CTRNNCell"]
 
@@ -131,6 +132,7 @@ class CTRNNCell(nn.Module):
         self.register_buffer("psi", torch.full((state_size,), float(psi)))
         # Recurrent inputs: the fed-back outputs, then every context unit.
         rec_idx = list(feedback) + list(range(output_size, state_size))
+        self._rec_idx = torch.tensor(rec_idx, dtype=torch.int64)
         contiguous = rec_idx == list(range(rec_idx[0], rec_idx[0] + len(rec_idx))) if rec_idx else True
         self._rec = slice(rec_idx[0], rec_idx[-1] + 1) if rec_idx and contiguous else rec_idx
 
@@ -160,6 +162,7 @@ class CTRNNCell(nn.Module):
         is_init: torch.Tensor | None = None,
         *,
         fused: bool = False,
+        active: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Runs the network over a sequence (time on dim ``-2`` of ``x``).
 
@@ -169,6 +172,8 @@ class CTRNNCell(nn.Module):
             is_init: optional ``[*E, *B, T, 1]`` booleans; where true, the state
                 entering that step is reset to zero (a new trial starts there).
             fused: use the hand-written BPTT (see :meth:`scan_states`).
+            active: optional ``[*E, *B]`` booleans (with ``fused``): the sequences
+                where false are skipped, their outputs zero (padding).
 
         ``*E`` are the ensemble dims of the parameters (none for one network;
         ``[N]`` for ``N`` stacked learners) and ``*B`` any batch dims.
@@ -179,9 +184,46 @@ class CTRNNCell(nn.Module):
             context units ``[*E, *B, T, context_size]`` after each step, and the
             state after the last step ``[*E, *B, state_size]``.
         """
-        states = self.scan_states(x, u, is_init, fused=fused)
-        act = torch.sigmoid(states)  # Eq. 11
+        if fused and self._native_ok(x):
+            states, act = self._native(x, u, is_init, active)
+        else:
+            states = self.scan_states(x, u, is_init, fused=fused)
+            act = torch.sigmoid(states)  # Eq. 11
         return act[..., : self.output_size], act[..., self.output_size :], states[..., -1, :]
+
+    def _native_ok(self, x: torch.Tensor) -> bool:
+        """Whether the native kernels run this scan: they take one ensemble dim at most, on the CPU."""
+        return (
+            self.w_in.dim() <= 3 and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+            and all(p.dtype == x.dtype for p in (self.w_in, self.w_rec, self.w_out)) and _native.available()
+            and not torch._C._functorch.is_functorch_wrapped_tensor(x)
+        )
+
+    def _native(self, x, u, is_init, active) -> tuple[torch.Tensor, torch.Tensor]:
+        """States and activations ``[*E, *B, T, S]`` by the native kernels (see :mod:`ctrnn_torchrl._native`)."""
+        n_ens = self.w_in.dim() - 2
+        self._check_scan_inputs(x, u, is_init, n_ens)
+        ens, batch, steps = x.shape[:n_ens], x.shape[n_ens:-2], x.shape[-2]
+
+        n = ens[0] if n_ens else 1
+
+        def e(v):  # the parameters with one ensemble dim
+            return v if n_ens else v.unsqueeze(0)
+
+        xe = x.reshape(n, -1, steps, x.shape[-1])
+        ue = u.reshape(n, xe.shape[1], -1)
+        reset = None if is_init is None else is_init.reshape(n, xe.shape[1], steps).to(torch.uint8).contiguous()
+        if active is not None:
+            active = active.reshape(n, xe.shape[1]).to(torch.uint8).contiguous()
+        rate = self.dt / self.tau  # [*E, S]
+        decay, gain = 1.0 - rate, rate * self.psi
+        offset = -0.5 * gain
+        states, act = native_scan(
+            xe, ue, e(self.w_in), e(self.w_rec), e(self.b_hidden), e(self.w_out), e(self.b_out),
+            e(decay), e(gain), e(offset), reset, active, self._rec_idx,
+        )
+        shape = (*ens, *batch, steps, self.state_size)
+        return states.reshape(shape), act.reshape(shape)
 
     def scan_states(
         self,
@@ -190,14 +232,19 @@ class CTRNNCell(nn.Module):
         is_init: torch.Tensor | None = None,
         *,
         fused: bool = False,
+        active: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Like :meth:`scan`, but returns the state ``u(t+1)`` after every step, ``[*E, *B, T, state_size]``.
 
         ``fused=True`` (at most one ensemble dim) runs the recurrence as one
-        :mod:`~ctrnn_torchrl.modules.fused` autograd function with a
-        hand-written BPTT: the same values, several times cheaper to
-        differentiate, but not for :func:`torch.vmap`.
+        autograd function with a hand-written BPTT: in the native kernels
+        (:mod:`ctrnn_torchrl._native`) where they are built, else in
+        :mod:`~ctrnn_torchrl.modules.fused`'s torch loop. The same values (to
+        float rounding), many times cheaper to differentiate, but not for
+        :func:`torch.vmap` or double backward.
         """
+        if fused and self._native_ok(x):
+            return self._native(x, u, is_init, active)[0]
         n_ens = self.w_in.dim() - 2
         self._check_scan_inputs(x, u, is_init, n_ens)
         ens = x.shape[:n_ens]

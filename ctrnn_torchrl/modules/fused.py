@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["fused_scan_states"]
+__all__ = ["fused_scan_states", "native_scan", "stable_sigmoid", "discounted_reverse_cumsum"]
 
 
 class _FusedScan(torch.autograd.Function):
@@ -91,3 +91,105 @@ def fused_scan_states(
 ) -> torch.Tensor:
     """States after each step ``[T, E, B, S]``; see :class:`_FusedScan` for the shapes."""
     return _FusedScan.apply(drive, u, reset, w_rec, w_out, b_out, decay, gain, offset, rec)
+
+
+class _NativeScan(torch.autograd.Function):
+    """The recurrence and its BPTT in the native kernels (:mod:`ctrnn_torchrl._native`): states and activations.
+
+    Shapes: ``x [E, B, T, I]``, ``u0 [E, B, S]``, weights ``w_in [E, I, H]``,
+    ``w_rec [E, R, H]``, ``b_h [E, H]``, ``w_out [E, H, S]``, ``b_out, decay,
+    gain, offset [E, S]``; ``reset [E, B, T]`` and ``active [E, B]`` are uint8
+    or ``None``. Returns ``(states, act)``, each ``[E, B, T, S]``.
+    """
+
+    @staticmethod
+    def forward(ctx, x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec):
+        from .. import _native
+
+        lib = _native.library()
+        suffix = "f64" if x.dtype == torch.float64 else "f32"
+        E, B, T, I = x.shape
+        H, S, R = w_in.shape[-1], w_out.shape[-1], rec.numel()
+        dims = _native.int_array([E, B, T, I, H, S, R])
+        params = [t.contiguous() for t in (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)]
+        x = x.contiguous()
+        u0 = u0.contiguous()
+        new = x.new_empty
+        states, act = new(E, B, T, S), new(E, B, T, S)
+        sr, sh, sy, sprev = new(E, B, T, R), new(E, B, T, H), new(E, B, T, S), new(E, B, T, S)
+        getattr(lib, f"scan_forward_{suffix}")(
+            _native.ptr(dims), _native.ptr(rec), _native.ptr(x), _native.ptr(u0), _native.ptr(reset),
+            _native.ptr(active), _native.ptr_array(params), *map(_native.ptr, (states, act, sr, sh, sy, sprev)),
+        )
+        ctx.save_for_backward(x, act, sr, sh, sy, sprev, *params)
+        ctx.extra = (reset, active, rec, dims, suffix)
+        return states, act
+
+    @staticmethod
+    def backward(ctx, g_states, g_act):
+        from .. import _native
+
+        lib = _native.library()
+        x, act, sr, sh, sy, sprev, *params = ctx.saved_tensors
+        reset, active, rec, dims, suffix = ctx.extra
+        E, B, T, I = x.shape
+        S = sy.shape[-1]
+        g_x = x.new_empty(E, B, T, I) if ctx.needs_input_grad[0] else None
+        grads = [g_x, x.new_empty(E, B, S)] + [torch.empty_like(p) for p in params]
+        g_states = None if g_states is None else g_states.contiguous()
+        g_act = None if g_act is None else g_act.contiguous()
+        getattr(lib, f"scan_backward_{suffix}")(
+            _native.ptr(dims), _native.ptr(rec), _native.ptr(x), _native.ptr(reset), _native.ptr(active),
+            _native.ptr_array(params), *map(_native.ptr, (act, sr, sh, sy, sprev, g_states, g_act)),
+            _native.ptr_array(grads),
+        )
+        return (*grads, None, None, None)
+
+
+def native_scan(x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec):
+    """``(states, act)`` ``[E, B, T, S]`` by the native kernels; see :class:`_NativeScan` for the shapes."""
+    return _NativeScan.apply(x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec)
+
+
+def stable_sigmoid(x: torch.Tensor) -> torch.Tensor:
+    """``torch.sigmoid`` computed by the same code for every element (no gradient), where the native kernels are.
+
+    ``torch.sigmoid`` computes the tail of a tensor with scalar code and the
+    rest with vector code, which round differently: an element's value then
+    depends on its place in the tensor, i.e. on what else shares the batch.
+    """
+    from .. import _native
+
+    lib = _native.library()
+    if lib is None or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return torch.sigmoid(x)
+    x = x.detach().contiguous()
+    out = torch.empty_like(x)
+    fn = lib.sigmoid_f64 if x.dtype == torch.float64 else lib.sigmoid_f32
+    fn(x.numel(), _native.ptr(x), _native.ptr(out))
+    return out
+
+
+def discounted_reverse_cumsum(x: torch.Tensor, c: torch.Tensor | float) -> torch.Tensor:
+    """``out[..., t] = sum_l c^l x[..., t + l]`` along the last dim (no gradient); ``c`` a number or ``x.shape[:-1]``.
+
+    One loop per row in the native kernels where they are built (each row the
+    same code whatever shares the batch), else a loop over time in torch.
+    """
+    from .. import _native
+
+    x = x.detach()
+    c = torch.as_tensor(c, dtype=x.dtype).expand(x.shape[:-1]).contiguous()
+    lib = _native.library()
+    if lib is None or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        out = torch.empty_like(x)
+        acc = torch.zeros_like(x[..., 0])
+        for t in range(x.shape[-1] - 1, -1, -1):
+            acc = x[..., t] + c * acc
+            out[..., t] = acc
+        return out
+    x = x.contiguous()
+    out = torch.empty_like(x)
+    fn = lib.discounted_reverse_cumsum_f64 if x.dtype == torch.float64 else lib.discounted_reverse_cumsum_f32
+    fn(x.numel() // max(1, x.shape[-1]), x.shape[-1], _native.ptr(x), _native.ptr(c), _native.ptr(out))
+    return out

@@ -1,0 +1,360 @@
+/* Native kernels of ctrnn-torchrl: the CTRNN recurrence (Eqs. 6, 8, 10, 11) with its
+ * hand-written BPTT, the pendulum of Eq. 14, and one fused rollout of network + pendulum.
+ *
+ * Every learner e and every trial b is computed by the same code in the same order,
+ * whatever else shares the batch: a learner's numbers do not depend on its batch-mates
+ * (ATen's vectorised elementwise kernels compute the tail of a tensor with scalar code,
+ * so torch.sigmoid of one element depends on where it lies in the tensor).
+ * Built with -ffp-contract=off: no fused multiply-adds, so the float arithmetic is that
+ * of the source, as in the Python reference.
+ *
+ * This file includes itself twice to define the scan for float (_f32) and double (_f64).
+ */
+#ifndef REAL
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+#include <stdlib.h>
+
+#define REAL float
+#define FN(name) name##_f32
+#define EXP expf
+#include __FILE__
+#undef REAL
+#undef FN
+#undef EXP
+#define REAL double
+#define FN(name) name##_f64
+#define EXP exp
+#include __FILE__
+#undef REAL
+#undef FN
+#undef EXP
+
+int ctrnn_native_version(void) { return 4; }
+
+/* ---------------------------------------------------------------- pendulum (Eq. 14) */
+
+/* n classical RK4 (integrator 0) or explicit Euler (1) steps of size h of
+ * theta'' = a sin(theta) + b theta' + drive; the same operations, in the same order,
+ * as ctrnn_torchrl/envs/pendulum.py. */
+static inline void advance_one(double *theta_p, double *omega_p, double drive, double a, double b,
+                               double h, int64_t n, int64_t integrator) {
+    double theta = *theta_p, omega = *omega_p;
+    if (integrator == 0) {
+        double hh = 0.5 * h, h6 = h / 6.0;
+        for (int64_t i = 0; i < n; i++) {
+            double k1 = a * sin(theta) + b * omega + drive;
+            double omega2 = omega + hh * k1;
+            double k2 = a * sin(theta + hh * omega) + b * omega2 + drive;
+            double omega3 = omega + hh * k2;
+            double k3 = a * sin(theta + hh * omega2) + b * omega3 + drive;
+            double omega4 = omega + h * k3;
+            double k4 = a * sin(theta + h * omega3) + b * omega4 + drive;
+            theta = theta + h6 * (omega + 2.0 * (omega2 + omega3) + omega4);
+            omega = omega + h6 * (k1 + 2.0 * (k2 + k3) + k4);
+        }
+    } else {
+        for (int64_t i = 0; i < n; i++) {
+            double acc = a * sin(theta) + b * omega + drive;
+            theta = theta + h * omega;
+            omega = omega + h * acc;
+        }
+    }
+    *theta_p = theta;
+    *omega_p = omega;
+}
+
+void pendulum_advance(int64_t count, double *theta, double *omega, const double *drive, double a, double b,
+                      double h, int64_t n, int64_t integrator) {
+    for (int64_t i = 0; i < count; i++) advance_one(theta + i, omega + i, drive[i], a, b, h, n, integrator);
+}
+
+/* ---------------------------------------------------------------- fused rollout */
+
+static inline float observe_angle(float theta, int64_t mapping) {
+    const float two_pi = (float)(2.0 * M_PI), four_pi = (float)(4.0 * M_PI);
+    float o;
+    if (mapping == 0) {
+        o = (theta + two_pi) / four_pi;
+    } else {
+        float m = fmodf(theta, two_pi);
+        if (m != 0.0f && m < 0.0f) m += two_pi;
+        o = m / two_pi;
+    }
+    return o < 0.0f ? 0.0f : (o > 1.0f ? 1.0f : o);
+}
+
+static inline void observe(float *obs, double theta, double omega, int64_t mapping, int64_t full, float vscale) {
+    obs[0] = observe_angle((float)theta, mapping);
+    if (full) {
+        float v = 0.5f + (float)omega * vscale;
+        obs[1] = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
+    }
+}
+
+/* dims: E, B, T, I, H, S, R, value_idx, action_idx, noise_len, max_steps, substeps, integrator, mapping, full_obs
+ * envp: a, b, h, inertia, max_torque, velocity_scale, action_low, action_high, over_rotation
+ * params: w_in [E,I,H], w_rec [E,R,H], b_h [E,H], w_out [E,H,S], b_out [E,S], decay, gain, offset [E,S]
+ * noise [E,B,noise_len] (action units). outs, all [E,B,T,...]:
+ *  0 obs [I] f32, 1 theta f32, 2 theta_dot f32, 3 state [S] f32, 4 is_init u8, 5 step_count i64,
+ *  6 episode_reward f32, 7 act [S] f32, 8 next state [S] f32, 9 action f32, 10 next obs [I] f32,
+ *  11 next theta f32, 12 next theta_dot f32, 13 reward f32, 14 next episode_reward f32,
+ *  15 next step_count i64, 16 terminated u8, 17 truncated u8 */
+void rollout(const int64_t *dims, const int64_t *rec, const double *envp, const float **params,
+             const float *noise, void **outs) {
+    const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
+    const int64_t vi = dims[7], ai = dims[8], NL = dims[9], max_steps = dims[10], nsub = dims[11];
+    const int64_t integrator = dims[12], mapping = dims[13], full = dims[14];
+    const double a = envp[0], bcoef = envp[1], h = envp[2], inertia = envp[3], max_torque = envp[4];
+    const float vscale = (float)envp[5], low = (float)envp[6], high = (float)envp[7];
+    const double limit = envp[8];
+    const float span = high - low;
+    (void)vi;
+    float *o_obs = outs[0], *o_th = outs[1], *o_thd = outs[2], *o_state = outs[3];
+    uint8_t *o_init = outs[4];
+    int64_t *o_step = outs[5];
+    float *o_er = outs[6], *o_act = outs[7], *o_nstate = outs[8], *o_action = outs[9], *o_nobs = outs[10];
+    float *o_nth = outs[11], *o_nthd = outs[12], *o_rew = outs[13], *o_ner = outs[14];
+    int64_t *o_nstep = outs[15];
+    uint8_t *o_term = outs[16], *o_trunc = outs[17];
+    float *u = malloc(sizeof(float) * (S + R + H + S + 4));
+    float *r = u + S, *hid = r + R, *y = hid + H, obs[4];
+    for (int64_t e = 0; e < E; e++) {
+        const float *w_in = params[0] + e * I * H, *w_rec = params[1] + e * R * H, *b_h = params[2] + e * H;
+        const float *w_out = params[3] + e * H * S, *b_out = params[4] + e * S;
+        const float *decay = params[5] + e * S, *gain = params[6] + e * S, *offset = params[7] + e * S;
+        for (int64_t b = 0; b < B; b++) {
+            const int64_t tb = e * B + b;
+            const float *nz = noise + tb * NL;
+            double theta = 0.0, omega = 0.0;
+            int64_t step = 0, init = 1;
+            float ep_reward = 0.0f;
+            memset(u, 0, sizeof(float) * S);
+            observe(obs, theta, omega, mapping, full, vscale);
+            for (int64_t t = 0; t < T; t++) {
+                const int64_t i = tb * T + t;
+                for (int64_t k = 0; k < I; k++) o_obs[i * I + k] = obs[k];
+                o_th[i] = (float)theta;
+                o_thd[i] = (float)omega;
+                if (init) memset(u, 0, sizeof(float) * S);
+                for (int64_t k = 0; k < S; k++) o_state[i * S + k] = u[k];
+                o_init[i] = (uint8_t)init;
+                o_step[i] = step;
+                o_er[i] = ep_reward;
+                step_f32(I, H, S, R, rec, obs, u, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, r, hid, y);
+                for (int64_t k = 0; k < S; k++) {
+                    o_nstate[i * S + k] = u[k];
+                    o_act[i * S + k] = 1.0f / (1.0f + expf(-u[k]));
+                }
+                float act = low + span * o_act[i * S + ai];
+                act = act + nz[step < NL ? step : NL - 1];
+                act = act < low ? low : (act > high ? high : act);
+                o_action[i] = act;
+                double torque = (double)act;
+                torque = torque > -max_torque ? torque : -max_torque;
+                torque = torque < max_torque ? torque : max_torque;
+                advance_one(&theta, &omega, torque / inertia, a, bcoef, h, nsub, integrator);
+                const int term = fabs(theta) > limit;
+                double c = (1.0 - cos(theta)) / 2.0;
+                const float reward = term ? -1.0f : (float)(c * c);
+                step += 1;
+                ep_reward = ep_reward + reward;
+                const int trunc = step >= max_steps;
+                observe(obs, theta, omega, mapping, full, vscale);
+                for (int64_t k = 0; k < I; k++) o_nobs[i * I + k] = obs[k];
+                o_nth[i] = (float)theta;
+                o_nthd[i] = (float)omega;
+                o_rew[i] = reward;
+                o_ner[i] = ep_reward;
+                o_nstep[i] = step;
+                o_term[i] = (uint8_t)term;
+                o_trunc[i] = (uint8_t)trunc;
+                init = 0;
+                if (term || trunc) { /* the rollout resets this pendulum and goes on */
+                    theta = omega = 0.0;
+                    step = 0;
+                    ep_reward = 0.0f;
+                    init = 1;
+                    observe(obs, theta, omega, mapping, full, vscale);
+                }
+            }
+        }
+    }
+    free(u);
+}
+
+#else /* ------------------------------------------------ the scan, for REAL = float, double */
+
+static inline REAL FN(sig)(REAL x) { return (REAL)1 / ((REAL)1 + EXP(-x)); }
+
+/* One step of Eqs. 6, 8, 10 for one trial: u <- offset + decay u + gain y. Saves r, h, y. */
+static inline void FN(step)(int64_t I, int64_t H, int64_t S, int64_t R, const int64_t *rec, const REAL *x, REAL *u,
+                            const REAL *w_in, const REAL *w_rec, const REAL *b_h, const REAL *w_out,
+                            const REAL *b_out, const REAL *decay, const REAL *gain, const REAL *offset,
+                            REAL *r, REAL *h, REAL *y) {
+    for (int64_t k = 0; k < R; k++) r[k] = FN(sig)(u[rec[k]]);
+    for (int64_t j = 0; j < H; j++) {
+        REAL d = b_h[j];
+        for (int64_t i = 0; i < I; i++) d = d + x[i] * w_in[i * H + j];
+        for (int64_t k = 0; k < R; k++) d = d + r[k] * w_rec[k * H + j];
+        h[j] = FN(sig)(d);
+    }
+    for (int64_t s = 0; s < S; s++) {
+        REAL z = b_out[s];
+        for (int64_t j = 0; j < H; j++) z = z + h[j] * w_out[j * S + s];
+        y[s] = FN(sig)(z);
+    }
+    for (int64_t s = 0; s < S; s++) u[s] = (offset[s] + decay[s] * u[s]) + gain[s] * y[s];
+}
+
+/* dims: E, B, T, I, H, S, R. x [E,B,T,I], u0 [E,B,S], reset [E,B,T] or NULL, active [E,B] or NULL.
+ * Writes states u(t+1) and activations sigmoid(u(t+1)) [E,B,T,S], and saves r [E,B,T,R], h [.., H],
+ * y [.., S] and the state entering each step prev [.., S]. Inactive trials are zeros. */
+void FN(scan_forward)(const int64_t *dims, const int64_t *rec, const REAL *x, const REAL *u0, const uint8_t *reset,
+                      const uint8_t *active, const REAL **p, REAL *states, REAL *act, REAL *sr, REAL *sh, REAL *sy,
+                      REAL *sprev) {
+    const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
+    REAL *u = malloc(sizeof(REAL) * (S > 0 ? S : 1));
+    for (int64_t e = 0; e < E; e++) {
+        const REAL *w_in = p[0] + e * I * H, *w_rec = p[1] + e * R * H, *b_h = p[2] + e * H;
+        const REAL *w_out = p[3] + e * H * S, *b_out = p[4] + e * S;
+        const REAL *decay = p[5] + e * S, *gain = p[6] + e * S, *offset = p[7] + e * S;
+        for (int64_t b = 0; b < B; b++) {
+            const int64_t tb = e * B + b;
+            if (active && !active[tb]) {
+                memset(states + tb * T * S, 0, sizeof(REAL) * T * S);
+                memset(act + tb * T * S, 0, sizeof(REAL) * T * S);
+                memset(sr + tb * T * R, 0, sizeof(REAL) * T * R);
+                memset(sh + tb * T * H, 0, sizeof(REAL) * T * H);
+                memset(sy + tb * T * S, 0, sizeof(REAL) * T * S);
+                memset(sprev + tb * T * S, 0, sizeof(REAL) * T * S);
+                continue;
+            }
+            memcpy(u, u0 + tb * S, sizeof(REAL) * S);
+            for (int64_t t = 0; t < T; t++) {
+                const int64_t i = tb * T + t;
+                if (reset && reset[i]) memset(u, 0, sizeof(REAL) * S);
+                memcpy(sprev + i * S, u, sizeof(REAL) * S);
+                FN(step)(I, H, S, R, rec, x + i * I, u, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset,
+                         sr + i * R, sh + i * H, sy + i * S);
+                for (int64_t s = 0; s < S; s++) {
+                    states[i * S + s] = u[s];
+                    act[i * S + s] = FN(sig)(u[s]);
+                }
+            }
+        }
+    }
+    free(u);
+}
+
+/* BPTT of scan_forward. g_states, g_act: the upstream gradients [E,B,T,S] (either may be NULL).
+ * grads: g_x [E,B,T,I] (or NULL), g_u0 [E,B,S], g_w_in [E,I,H], g_w_rec [E,R,H], g_b_h [E,H],
+ * g_w_out [E,H,S], g_b_out [E,S], g_decay, g_gain, g_offset [E,S]. Each learner's weight gradients are
+ * summed over its trials in order, then over time from the last step, in double. */
+void FN(scan_backward)(const int64_t *dims, const int64_t *rec, const REAL *x, const uint8_t *reset,
+                       const uint8_t *active, const REAL **p, const REAL *act, const REAL *sr, const REAL *sh,
+                       const REAL *sy, const REAL *sprev, const REAL *g_states, const REAL *g_act, REAL **g) {
+    const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
+    const int64_t nacc = I * H + R * H + H + H * S + 4 * S;
+    double *acc = malloc(sizeof(double) * (nacc > 0 ? nacc : 1));
+    REAL *gu = malloc(sizeof(REAL) * (2 * S + H + 2));
+    REAL *gy = gu + S, *gh = gy + S + 1;
+    REAL *g_x = g[0], *g_u0 = g[1];
+    for (int64_t e = 0; e < E; e++) {
+        const REAL *w_in = p[0] + e * I * H, *w_rec = p[1] + e * R * H;
+        const REAL *w_out = p[3] + e * H * S;
+        const REAL *decay = p[5] + e * S, *gain = p[6] + e * S;
+        double *a_w_in = acc, *a_w_rec = a_w_in + I * H, *a_b_h = a_w_rec + R * H, *a_w_out = a_b_h + H;
+        double *a_b_out = a_w_out + H * S, *a_decay = a_b_out + S, *a_gain = a_decay + S, *a_offset = a_gain + S;
+        memset(acc, 0, sizeof(double) * nacc);
+        for (int64_t b = 0; b < B; b++) {
+            const int64_t tb = e * B + b;
+            if (active && !active[tb]) {
+                if (g_x) memset(g_x + tb * T * I, 0, sizeof(REAL) * T * I);
+                memset(g_u0 + tb * S, 0, sizeof(REAL) * S);
+                continue;
+            }
+            memset(gu, 0, sizeof(REAL) * S);
+            for (int64_t t = T - 1; t >= 0; t--) {
+                const int64_t i = tb * T + t;
+                const REAL *r = sr + i * R, *h = sh + i * H, *y = sy + i * S, *prev = sprev + i * S;
+                const REAL *xi = x + i * I;
+                /* g = dL/du(t+1): from later steps, and from this step's state and activation */
+                for (int64_t s = 0; s < S; s++) {
+                    REAL gs = gu[s];
+                    if (g_states) gs = gs + g_states[i * S + s];
+                    if (g_act) {
+                        const REAL av = act[i * S + s];
+                        gs = gs + g_act[i * S + s] * (av * ((REAL)1 - av));
+                    }
+                    gu[s] = gs;
+                }
+                for (int64_t s = 0; s < S; s++) gy[s] = gu[s] * (gain[s] * (y[s] * ((REAL)1 - y[s])));
+                for (int64_t j = 0; j < H; j++) {
+                    REAL v = 0;
+                    for (int64_t s = 0; s < S; s++) v = v + gy[s] * w_out[j * S + s];
+                    gh[j] = v * (h[j] * ((REAL)1 - h[j]));
+                }
+                for (int64_t s = 0; s < S; s++) {
+                    a_decay[s] += (double)gu[s] * (double)prev[s];
+                    a_gain[s] += (double)gu[s] * (double)y[s];
+                    a_offset[s] += (double)gu[s];
+                    a_b_out[s] += (double)gy[s];
+                }
+                for (int64_t j = 0; j < H; j++) {
+                    for (int64_t s = 0; s < S; s++) a_w_out[j * S + s] += (double)h[j] * (double)gy[s];
+                    a_b_h[j] += (double)gh[j];
+                }
+                for (int64_t k = 0; k < R; k++)
+                    for (int64_t j = 0; j < H; j++) a_w_rec[k * H + j] += (double)r[k] * (double)gh[j];
+                for (int64_t ii = 0; ii < I; ii++)
+                    for (int64_t j = 0; j < H; j++) a_w_in[ii * H + j] += (double)xi[ii] * (double)gh[j];
+                if (g_x) {
+                    for (int64_t ii = 0; ii < I; ii++) {
+                        REAL v = 0;
+                        for (int64_t j = 0; j < H; j++) v = v + gh[j] * w_in[ii * H + j];
+                        g_x[i * I + ii] = v;
+                    }
+                }
+                /* dL/du(t): the leak, and the recurrent inputs of Eq. 6 */
+                for (int64_t s = 0; s < S; s++) gu[s] = gu[s] * decay[s];
+                for (int64_t k = 0; k < R; k++) {
+                    REAL v = 0;
+                    for (int64_t j = 0; j < H; j++) v = v + gh[j] * w_rec[k * H + j];
+                    gu[rec[k]] = gu[rec[k]] + v * (r[k] * ((REAL)1 - r[k]));
+                }
+                if (reset && reset[i]) memset(gu, 0, sizeof(REAL) * S);
+            }
+            memcpy(g_u0 + tb * S, gu, sizeof(REAL) * S);
+        }
+        REAL *outs[8] = {g[2] + e * I * H, g[3] + e * R * H, g[4] + e * H, g[5] + e * H * S,
+                         g[6] + e * S, g[7] + e * S, g[8] + e * S, g[9] + e * S};
+        const int64_t sizes[8] = {I * H, R * H, H, H * S, S, S, S, S};
+        const double *src = acc;
+        for (int k = 0; k < 8; k++) {
+            for (int64_t m = 0; m < sizes[k]; m++) outs[k][m] = (REAL)src[m];
+            src += sizes[k];
+        }
+    }
+    free(acc);
+    free(gu);
+}
+
+/* out[r, t] = sum_{l >= 0} c[r]^l x[r, t + l] over rows [rows, T] (a discounted sum of what is still to come). */
+void FN(discounted_reverse_cumsum)(int64_t rows, int64_t T, const REAL *x, const REAL *c, REAL *out) {
+    for (int64_t r = 0; r < rows; r++) {
+        REAL acc = 0;
+        for (int64_t t = T - 1; t >= 0; t--) {
+            acc = x[r * T + t] + c[r] * acc;
+            out[r * T + t] = acc;
+        }
+    }
+}
+
+/* Elementwise logistic sigmoid, the same code for every element. */
+void FN(sigmoid)(int64_t n, const REAL *x, REAL *out) {
+    for (int64_t i = 0; i < n; i++) out[i] = FN(sig)(x[i]);
+}
+
+#endif

@@ -1,0 +1,196 @@
+"""A whole rollout of the CTRNN policy on the swing-up pendulum in one native call.
+
+:meth:`BatchedLearners.collect <ctrnn_torchrl.learners.BatchedLearners.collect>`
+runs ``env.rollout(max_steps, policy, break_when_any_done=False)``: per control
+step, TorchRL's step machinery, six transforms, the module, the head, the
+noise and the env's integrator, about 1 ms of dispatch for a few microseconds
+of arithmetic. Where the env is :func:`~ctrnn_torchrl.envs.make_swingup_env`'s
+composition (plus the module's primer) and the native kernels are built, the
+same rollout runs as one C loop (:mod:`ctrnn_torchrl._native`) and this module
+assembles the tensordict ``env.rollout`` would return: the same keys, shapes
+and dtypes, the same values to float rounding (``tests/test_fast_rollout.py``),
+a pendulum reset and run on after an over-rotation as the rollout does.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TensorDictPrimer, TransformedEnv
+
+from .. import _native
+from ..envs import SwingUpPendulumEnv
+from ..envs.pendulum import OVER_ROTATION
+from ..envs.transforms import _MAPPINGS, AngleOnlyObservation
+
+__all__ = ["swingup_kernel_env", "native_rollout", "cell_weights"]
+
+_MAPPING_CODE = {_MAPPINGS["linear"]: 0, _MAPPINGS["wrapped"]: 1}
+
+
+def swingup_kernel_env(env) -> dict | None:
+    """The env's parameters for the native rollout, or ``None`` if the env is not one it reproduces.
+
+    It reproduces ``make_swingup_env(...)`` with a ``TensorDictPrimer`` appended:
+    a :class:`~ctrnn_torchrl.envs.SwingUpPendulumEnv` under exactly
+    ``StepCounter``, ``AngleOnlyObservation`` (``"linear"`` or ``"wrapped"``),
+    ``InitTracker``, ``RewardSum`` and primers; anything else runs through
+    ``env.rollout``.
+    """
+    if not isinstance(env, TransformedEnv) or type(env.base_env) is not SwingUpPendulumEnv:
+        return None
+    base = env.base_env
+    transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+    kinds = [type(t) for t in transforms]
+    primers = [t for t in transforms if type(t) is TensorDictPrimer]
+    if kinds[:4] != [StepCounter, AngleOnlyObservation, InitTracker, RewardSum] or len(primers) != len(kinds) - 4:
+        return None
+    counter, observation = transforms[0], transforms[1]
+    if observation.mapping not in _MAPPING_CODE or counter.max_steps is None or counter.update_done is False:
+        return None
+    if base.device.type != "cpu" or base.dtype != torch.float32:
+        return None
+    return {
+        "batch_size": tuple(env.batch_size),
+        "max_steps": int(counter.max_steps),
+        "mapping": _MAPPING_CODE[observation.mapping],
+        "velocity_scale": observation.velocity_scale,
+        "params": (base._a, base._b, base.control_period / base.substeps, base.inertia, base.max_torque),
+        "substeps": base.substeps,
+        "integrator": 0 if base.integrator == "rk4" else 1,
+    }
+
+
+WEIGHTS = ("w_in", "w_rec", "b_hidden", "w_out", "b_out")
+
+
+def cell_weights(cell) -> list[torch.Tensor]:
+    """The kernel's parameters of a cell holding stacked parameters ``[E, ...]``: the five weights, then
+    the leak ``decay``, ``gain`` and ``offset`` of Eq. 10 (``[E, S]`` each), float32 and contiguous."""
+    with torch.no_grad():
+        w = [getattr(cell, name) for name in WEIGHTS]
+        if w[0].dim() != 3:
+            raise ValueError(f"expected stacked parameters [E, ...], got w_in of shape {tuple(w[0].shape)}.")
+        rate = cell.dt / cell.tau
+        gain = rate * cell.psi
+        coef = [1.0 - rate, gain, -0.5 * gain]
+        return [t.detach().to(torch.float32).contiguous() for t in (*w, *coef)]
+
+
+def native_rollout(
+    spec: dict,
+    cell,
+    steps: int,
+    noise: torch.Tensor,
+    weights: list[torch.Tensor] | None = None,
+    *,
+    value_index: int,
+    action_index: int,
+    prediction_index: int | None,
+    action_low: float,
+    action_high: float,
+    keys: dict,
+) -> TensorDict:
+    """``steps`` control steps of the CTRNN policy (stacked parameters ``[E, ...]`` on ``cell``) on the pendulum.
+
+    Args:
+        spec: :func:`swingup_kernel_env` of the env (its batch is ``(E,)`` or ``(E, B)``).
+        cell: the :class:`~ctrnn_torchrl.modules.CTRNNCell`, holding the learners'
+            stacked parameters (inside ``params.to_module(cell)``).
+        steps: the rollout length.
+        noise: the action noise ``batch + (L,)`` in action units, indexed by the step count.
+        weights: the networks' parameters (:func:`cell_weights`), ``E`` of them
+            for a batch of ``E x B`` pendulums (default: the cell's own); e.g.
+            one perturbed network per pendulum.
+
+    Keyword Args:
+        value_index, action_index, prediction_index: the output units the head reads.
+        action_low, action_high: the action range.
+        keys: the tensordict keys: ``observation``, ``state``, ``output``,
+            ``context``, ``prediction``, ``value``, ``action``.
+
+    Returns:
+        the rollout ``batch + (steps,)``, as ``env.rollout(steps, policy, break_when_any_done=False)``.
+    """
+    lib = _native.library()
+    batch = spec["batch_size"]
+    obs_size = 1 if spec["velocity_scale"] is None else 2
+    if cell.input_size != obs_size:
+        raise ValueError(f"the cell takes {cell.input_size} inputs, the env observes {obs_size}.")
+    params = cell_weights(cell) if weights is None else weights
+    n = params[0].shape[0]
+    total = 1
+    for size in batch:
+        total *= size
+    if total % n:
+        raise ValueError(f"{n} networks do not divide a batch of {tuple(batch)} pendulums.")
+    k = total // n
+    H, S, R = cell.hidden_size, cell.state_size, len(cell._rec_idx)
+    T = int(steps)
+    noise = noise.to(torch.float32).reshape(n, k, -1).contiguous()
+    dims = _native.int_array([
+        n, k, T, obs_size, H, S, R, value_index, action_index, noise.shape[-1], spec["max_steps"], spec["substeps"],
+        spec["integrator"], spec["mapping"], int(obs_size == 2),
+    ])
+    a, b, h, inertia, max_torque = spec["params"]
+    envp = torch.tensor([a, b, h, inertia, max_torque, spec["velocity_scale"] or 0.0, action_low, action_high,
+                         OVER_ROTATION], dtype=torch.float64)
+    f32, u8, i64 = torch.float32, torch.uint8, torch.int64
+    shape = (n, k, T)
+    outs = [
+        torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
+        torch.empty(*shape, S, dtype=f32), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=i64),
+        torch.empty(*shape, dtype=f32), torch.empty(*shape, S, dtype=f32), torch.empty(*shape, S, dtype=f32),
+        torch.empty(*shape, dtype=f32), torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32),
+        torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
+        torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8),
+    ]
+    lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array(params),
+                _native.ptr(noise), _native.ptr_array(outs))
+    (obs, theta, theta_dot, state, is_init, step, ep_reward, act, next_state, action, next_obs, next_theta,
+     next_theta_dot, reward, next_ep_reward, next_step, terminated, truncated) = outs
+    out_batch = (*batch, T)
+
+    def col(t):  # [n, k, T] -> batch + (T, 1)
+        return t.reshape(*out_batch, 1)
+
+    def vec(t):
+        return t.reshape(*out_batch, t.shape[-1])
+
+    output_size = cell.output_size
+    false = torch.zeros(*out_batch, 1, dtype=torch.bool)
+    terminated, truncated = col(terminated).bool(), col(truncated).bool()
+    root = {
+        keys["observation"]: vec(obs),
+        ("truth", "theta"): col(theta),
+        ("truth", "theta_dot"): col(theta_dot),
+        keys["state"]: vec(state),
+        "is_init": col(is_init).bool(),
+        "step_count": col(step),
+        "episode_reward": col(ep_reward),
+        "done": false,
+        "terminated": false.clone(),
+        "truncated": false.clone(),
+        keys["output"]: vec(act)[..., :output_size],
+        keys["value"]: vec(act)[..., value_index : value_index + 1],
+        keys["action"]: col(action),
+    }
+    if keys.get("context") is not None:
+        root[keys["context"]] = vec(act)[..., output_size:]
+    if prediction_index is not None:
+        root[keys["prediction"]] = vec(act)[..., prediction_index : prediction_index + obs_size]
+    nxt = {
+        keys["observation"]: vec(next_obs),
+        ("truth", "theta"): col(next_theta),
+        ("truth", "theta_dot"): col(next_theta_dot),
+        keys["state"]: vec(next_state),
+        "reward": col(reward),
+        "episode_reward": col(next_ep_reward),
+        "step_count": col(next_step),
+        "terminated": terminated,
+        "truncated": truncated,
+        "done": terminated | truncated,
+        "is_init": false.clone(),
+    }
+    td = TensorDict(root, batch_size=out_batch)
+    td.set("next", TensorDict(nxt, batch_size=out_batch))
+    return td
