@@ -43,14 +43,20 @@ def _save(fig, path: str | os.PathLike) -> None:
     plt.close(fig)
 
 
-def learning_curve(returns: Sequence[float], stored: Sequence[bool], path: str | os.PathLike, *, hold_at: int | None = None) -> None:
-    """Fig. 5: total reward of the stored trials, against their count."""
+def learning_curve(
+    returns: Sequence[float], stored: Sequence[bool], path: str | os.PathLike, *, hold_at: int | None = None,
+    balance_at: int | None = None,
+) -> None:
+    """Fig. 5: total reward of the stored trials, against their count; the first noisy hold and the learned balance marked."""
     kept = [r for r, s in zip(returns, stored) if s]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(range(1, len(kept) + 1), kept, lw=1, label="stored trials")
     if hold_at is not None:
-        ax.axvline(hold_at, color="tab:red", ls="--", lw=1, label=f"first hold (stored trial {hold_at})")
-        ax.legend()
+        ax.axvline(hold_at, color="tab:red", ls="--", lw=1, label=f"first noisy hold (stored trial {hold_at})")
+    if balance_at is not None:
+        ax.axvline(balance_at, color="tab:green", ls="-", lw=1, label=f"learned balance (stored trial {balance_at})")
+    if hold_at is not None or balance_at is not None:
+        ax.legend(fontsize=8)
     ax.set(xlabel="stored trial", ylabel="total reward", title="Fig. 5. Learning curve")
     _save(fig, path)
 

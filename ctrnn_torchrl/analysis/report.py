@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 
 from . import figures
-from .metrics import is_hold, linear_r2, pearson, value_max
+from .metrics import is_balanced, is_hold, linear_r2, pearson, value_max
 
 __all__ = ["LearnerRecord", "write_learner_outputs", "write_summary"]
 
@@ -21,12 +21,33 @@ def _finite(x: float) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def _trial_scores(trial: TensorDictBase, *, last: int = 40) -> tuple[float, bool, bool]:
+    """``(return, balanced, hold)`` of one recorded trial ``[T]``."""
+    reward = trial.get(("next", "reward")).squeeze(-1)
+    mask = trial.get("mask")
+    terminated = trial.get(("next", "terminated")).squeeze(-1)
+    theta = trial.get(("next", "truth", "theta")).squeeze(-1)
+    balanced = bool(is_balanced(theta, mask, terminated, last=last))
+    hold = bool(is_hold(reward, mask, terminated, max_steps=reward.shape[-1]))
+    return float((reward * mask).sum()), balanced, hold
+
+
 class LearnerRecord:
-    """The history of one learner: per-trial scalars, the first hold, and trials kept for the figures.
+    """The history of one learner: per-trial scalars, the noise-free evaluations, and trials kept for the figures.
+
+    Two tests of success are tracked (``docs/readings.md``, "Success"): the
+    paper's *hold* of a collected (noisy) trial, and the *learned balance*: the
+    first update after which the learner's own network, run noise-free from
+    rest, balances the pendulum (:func:`~ctrnn_torchrl.analysis.metrics.is_balanced`).
 
     Trials kept (Fig. 6, 8-11 show four trials across learning): the 5th and
-    30th stored trials, the best trial before the first hold, and the first
-    holding trial (or, without a hold, the last trial).
+    30th stored trials, the best trial before the first hold, the first
+    holding trial (or, without a hold, the last trial), and the first balanced
+    noise-free trial. The figures and the analysis numbers are of the balanced
+    trial where there is one, else of the holding trial, else of the last.
+
+    ``best_params`` holds the learner's best noise-free network so far: the
+    first that balanced, else the one with the best noise-free return.
     """
 
     def __init__(self, name: str, seed: int, config) -> None:
@@ -38,14 +59,28 @@ class LearnerRecord:
         self.success_wall_s: float | None = None
         self.best_return = -math.inf
         self.snapshots: dict[str, TensorDictBase] = {}
-        self.wall_s = self.collect_s = self.train_s = 0.0
+        self.wall_s = self.collect_s = self.train_s = self.eval_s = 0.0
+        # noise-free evaluations, one per update: (trials so far, return, balanced)
+        self.evals: list[tuple[int, float, bool]] = []
+        self.learned_balance_trial: int | None = None
+        self.learned_balance_stored: int | None = None
+        self.learned_balance_wall_s: float | None = None
+        self.best_eval_return = -math.inf
+        self.best_params = None
+        self.best_params_trial: int | None = None
         self.eval_success = False
         self.eval_return = None
-        self.eval_trial = None
+        self.kept_balance = False
+        self.robust_balance: bool | None = None
+        self.robust_return: float | None = None
 
     @property
     def success(self) -> bool:
         return self.success_trial is not None
+
+    @property
+    def learned_balance(self) -> bool:
+        return self.learned_balance_trial is not None
 
     @property
     def trials_stored(self) -> int:
@@ -61,56 +96,82 @@ class LearnerRecord:
         rollouts = result["rollout"][k]
         rollouts = rollouts.unsqueeze(0) if rollouts.ndim == 1 else rollouts
         for j in range(returns.shape[0]):
-            self._record_one(trial + j, float(returns[j]), bool(stored[j]), bool(holds[j]), rollouts[j], wall)
+            self._record_one(trial + j, float(returns[j]), bool(stored[j]), bool(holds[j]), rollouts, j, wall)
         if not self.success:
             self.snapshots["last trial"] = rollouts[-1].clone()
         self.wall_s, self.collect_s, self.train_s = wall, self.collect_s + collect_s, self.train_s + train_s
 
     def _record_one(
-        self, trial: int, ret: float, stored: bool, hold: bool, rollout: TensorDictBase, wall: float
+        self, trial: int, ret: float, stored: bool, hold: bool, rollouts: TensorDictBase, j: int, wall: float
     ) -> None:
         self.returns.append(ret)
         self.stored.append(stored)
         n_stored = self.trials_stored
         if stored and n_stored in (5, 30):
-            self.snapshots[f"stored trial {n_stored}"] = rollout.clone()
+            self.snapshots[f"stored trial {n_stored}"] = rollouts[j].clone()
         if not self.success:
             if ret > self.best_return:
-                self.snapshots["best before hold"] = rollout.clone()
+                self.snapshots["best before hold"] = rollouts[j].clone()
             if hold:
                 self.success_trial, self.success_trial_total = n_stored, trial + 1
                 self.success_wall_s = wall
-                self.snapshots["first hold"] = rollout.clone()
+                self.snapshots["first hold"] = rollouts[j].clone()
                 self.snapshots.pop("last trial", None)
         self.best_return = max(self.best_return, ret)
 
+    def record_eval(self, trials: int, trial: TensorDictBase, params, wall: float, eval_s: float = 0.0) -> bool:
+        """Adds the noise-free trial ``[T]`` of the learner's network after ``trials`` trials; returns ``balanced``.
+
+        ``params`` are that network's parameters (kept, as a copy, if it is the
+        best so far: the first balanced network, else the best return).
+        """
+        ret, balanced, _ = _trial_scores(trial)
+        self.evals.append((trials, ret, balanced))
+        self.eval_s += eval_s
+        first = balanced and not self.learned_balance
+        if first:
+            self.learned_balance_trial, self.learned_balance_wall_s = trials, wall
+            self.learned_balance_stored = self.trials_stored
+            self.snapshots["balanced eval"] = trial.clone()
+        if first or (not self.learned_balance and ret > self.best_eval_return):
+            self.best_params, self.best_params_trial = params.detach().clone(), trials
+        self.best_eval_return = max(self.best_eval_return, ret)
+        self.eval_return, self.kept_balance = ret, balanced
+        self.eval_success = bool(_trial_scores(trial)[2])
+        self.snapshots["last eval"] = trial.clone()
+        return balanced
+
+    def record_robust(self, trial: TensorDictBase, *, last: int) -> None:
+        """Scores a long noise-free trial of the final network (the robust balance: its last ``last`` steps)."""
+        ret, balanced, _ = _trial_scores(trial, last=last)
+        self.robust_return, self.robust_balance = ret, balanced
+
     def scalars(self) -> dict[str, float]:
-        """The latest trial's scalars, for a TorchRL logger."""
-        return {
-            "return": self.returns[-1],
-            "stored": float(self.stored[-1]),
+        """The latest update's scalars, for a TorchRL logger."""
+        k = max(1, int(self.config.trials_per_update))
+        last = self.returns[-k:]
+        out = {
+            "return": sum(last) / len(last),
+            "return_max": max(last),
+            "stored": float(sum(self.stored[-k:])),
             "trials_stored": float(self.trials_stored),
             "best_return": self.best_return,
             "success": float(self.success),
         }
-
-    def evaluate(self, trial: TensorDictBase) -> None:
-        """Scores a noise-free trial of the final network (SPEC §3 ``eval_success``)."""
-        reward = trial.get(("next", "reward")).squeeze(-1)
-        mask = trial.get("mask")
-        self.eval_return = float((reward * mask).sum())
-        self.eval_success = bool(is_hold(reward, mask, trial.get(("next", "terminated")).squeeze(-1)))
-        self.eval_trial = trial.clone()
+        if self.evals:
+            out.update(eval_return=self.evals[-1][1], eval_balanced=float(self.evals[-1][2]),
+                       learned_balance=float(self.learned_balance))
+        return out
 
     def key_trial(self) -> tuple[str, TensorDictBase]:
-        """The holding trial, else the last one: where the context and value are analysed."""
-        for label in ("first hold", "last trial"):
+        """Where the context and value are analysed: the balanced noise-free trial, else the holding one, else the last."""
+        for label in ("balanced eval", "first hold", "last trial"):
             if label in self.snapshots:
                 return label, self.snapshots[label]
         raise RuntimeError("no trial recorded yet")
 
     def metrics(self) -> dict:
-        """The ``metrics.json`` of SPEC §4."""
+        """The ``metrics.json`` of ``docs/readings.md`` ("What a run writes")."""
         label, trial = self.key_trial()
         mask = trial.get("mask")
         n = int(mask.sum())
@@ -123,6 +184,14 @@ class LearnerRecord:
         return {
             "name": self.name,
             "seed": self.seed,
+            "learned_balance": self.learned_balance,
+            "learned_balance_trial": self.learned_balance_trial,
+            "learned_balance_wall_s": self.learned_balance_wall_s,
+            "kept_balance": self.kept_balance,
+            "robust_balance": self.robust_balance,
+            "eval_return": self.eval_return,
+            "best_eval_return": _finite(self.best_eval_return),
+            "robust_return": self.robust_return,
             "success": self.success,
             "success_trial": self.success_trial,
             "success_trial_total": self.success_trial_total,
@@ -130,10 +199,12 @@ class LearnerRecord:
             "trials_total": len(self.returns),
             "trials_stored": self.trials_stored,
             "eval_success": self.eval_success,
-            "eval_return": self.eval_return,
             "best_return": self.best_return,
             "returns": self.returns,
             "stored": self.stored,
+            "eval_returns": [r for _, r, _ in self.evals],
+            "eval_balanced": [b for _, _, b in self.evals],
+            "eval_trials": [t for t, _, _ in self.evals],
             "value_max": vmax,
             "value_max_theta_deg": float(torch.rad2deg(theta[step]).squeeze()),  # step < n: value_max skips the padding
             "value_max_theta_dot_deg": float(torch.rad2deg(theta_dot[step])),
@@ -144,18 +215,24 @@ class LearnerRecord:
             "wall_s": self.wall_s,
             "collect_s": self.collect_s,
             "train_s": self.train_s,
+            "eval_s": self.eval_s,
             "config": dataclasses.asdict(self.config),
         }
 
 
-def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike) -> dict:
-    """Writes ``metrics.json`` and the four figures of SPEC §4 into ``out``; returns the metrics."""
+def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike, *, figures_too: bool = True) -> dict:
+    """Writes ``metrics.json`` and the four figures into ``out``; returns the metrics."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     metrics = record.metrics()
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    figures.learning_curve(record.returns, record.stored, out / "learning_curve.png", hold_at=record.success_trial)
-    order = ["stored trial 5", "stored trial 30", "best before hold", "first hold", "last trial"]
+    _write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    if not figures_too:
+        return metrics
+    figures.learning_curve(
+        record.returns, record.stored, out / "learning_curve.png", hold_at=record.success_trial,
+        balance_at=record.learned_balance_stored,
+    )
+    order = ["stored trial 5", "stored trial 30", "best before hold", "first hold", "last trial", "balanced eval"]
     trials = [(label, record.snapshots[label]) for label in order if label in record.snapshots][-4:]
     figures.phase_portraits(trials, out / "phase_portraits.png")
     label, key = record.key_trial()
@@ -164,33 +241,80 @@ def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike) -> dict
     return metrics
 
 
+def _write_text(path: Path, text: str) -> None:
+    """Writes a text file atomically (a kill leaves the old file or the new one, never half of one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def quantile(values: list[float], q: float) -> float | None:
+    """The ``q`` quantile of ``values`` (linear interpolation, as ``statistics.quantiles(..., method='inclusive')``)."""
+    if not values:
+        return None
+    v = sorted(values)
+    pos = q * (len(v) - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(v) - 1)
+    return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+
+
 def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, config=None) -> str:
-    """``summary.md``: one row per learner and the success rate."""
+    """``summary.md``: one row per learner, the counts over learners, and a row per setting of a sweep."""
     rows = [
-        "| learner | success | success_trial (stored) | trials to hold | trials in all | eval hold | best return "
-        "| max abs context r | speed R2, theta / theta + context | V_max | wall s to hold | wall s |",
+        "| learner | learned balance (trial) | wall s to balance | kept | robust | eval return | noisy hold "
+        "(stored / all trials) | best return | max abs context r | speed R2, theta / theta + context | V_max | wall s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    groups: dict[str, list[tuple[LearnerRecord, float]]] = {}
+    groups: dict[str, list[tuple[LearnerRecord, dict, float]]] = {}
     for rec in records:
         m = rec.metrics()
         corr = _max_abs_corr(m)
-        groups.setdefault(_setting(rec), []).append((rec, corr))
+        groups.setdefault(_setting(rec), []).append((rec, m, corr))
+        hold = f"{m['success_trial']} / {m['success_trial_total']}" if rec.success else "-"
         rows.append(
-            f"| {rec.name} | {'yes' if rec.success else 'no'} | {m['success_trial'] or '-'} "
-            f"| {m['success_trial_total'] or '-'} | {m['trials_total']} | {'yes' if m['eval_success'] else 'no'} "
-            f"| {m['best_return']:.1f} | {corr:.2f} | {_num(m['speed_r2']['theta'], 2)} / {_num(m['speed_r2']['theta_context'], 2)} "
-            f"| {m['value_max']:.2f} "
-            f"| {_num(m['success_wall_s'], 0)} | {m['wall_s']:.0f} |"
+            f"| {rec.name} | {m['learned_balance_trial'] or '-'} | {_num(m['learned_balance_wall_s'], 0)} "
+            f"| {_yes(m['kept_balance'])} | {_yes(m['robust_balance'])} | {_num(m['eval_return'], 1)} | {hold} "
+            f"| {m['best_return']:.1f} | {corr:.2f} "
+            f"| {_num(m['speed_r2']['theta'], 2)} / {_num(m['speed_r2']['theta_context'], 2)} "
+            f"| {m['value_max']:.2f} | {m['wall_s']:.0f} |"
         )
-    n_ok = sum(r.success for r in records)
-    text = "\n".join(rows) + f"\n\nSuccess: {n_ok} of {len(records)} learners held the pendulum upright.\n"
-    if len(groups) > 1:
-        text += "\n" + _by_setting(groups)
+    n = len(records)
+    text = "\n".join(rows) + "\n\n" + _counts(records) + "\n"
+    text += "\n" + _by_setting(groups)
     if config is not None:
         text += f"\nConfig: `{dataclasses.asdict(config)}`\n"
-    Path(path).write_text(text)
+    del n
+    _write_text(Path(path), text)
     return text
+
+
+def _counts(records: list[LearnerRecord]) -> str:
+    learned = [r for r in records if r.learned_balance]
+    trials = [r.learned_balance_trial for r in learned]
+    walls = [r.learned_balance_wall_s for r in learned]
+    n = len(records)
+    text = (
+        f"Learned balance: {len(learned)} of {n} learners (the network, run noise-free from rest, balanced within "
+        f"10 degrees of upright over the last 2 s)"
+    )
+    if learned:
+        text += (
+            f", after a median of {_num(statistics.median(trials), 0)} trials (90th percentile "
+            f"{_num(quantile(trials, 0.9), 0)}) and {_num(statistics.median(walls), 0)} s of the run "
+            f"(90th percentile {_num(quantile(walls, 0.9), 0)} s)"
+        )
+    kept = sum(r.kept_balance for r in records)
+    robust = [r.robust_balance for r in records if r.robust_balance is not None]
+    text += f". Kept to the end: {kept} of {n}."
+    if robust:
+        text += f" Robust (20 s noise-free, the last 15 s balanced): {sum(robust)} of {len(robust)}."
+    text += f" Noisy hold (the paper's test): {sum(r.success for r in records)} of {n}."
+    return text
+
+
+def _yes(value) -> str:
+    return "-" if value is None else ("yes" if value else "no")
 
 
 def _setting(record: LearnerRecord) -> str:
@@ -204,8 +328,8 @@ def _num(value: float | None, digits: int) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def _median(values: list[float]) -> str:
-    return f"{statistics.median(values):.0f}" if values else "-"
+def _median(values: list[float], digits: int = 0) -> str:
+    return f"{statistics.median(values):.{digits}f}" if values else "-"
 
 
 def _max_abs_corr(metrics: dict) -> float:
@@ -214,20 +338,29 @@ def _max_abs_corr(metrics: dict) -> float:
     return max(corr) if corr else float("nan")
 
 
-def _by_setting(groups: dict[str, list[tuple[LearnerRecord, float]]]) -> str:
-    """One row per setting of a sweep, over its seeds (each learner with its :func:`_max_abs_corr`)."""
+def _by_setting(groups: dict[str, list[tuple[LearnerRecord, dict, float]]]) -> str:
+    """One row per setting, over its seeds: counts, medians and 90th percentiles."""
     rows = [
-        "| setting | held | success_trial (stored), median | trials to hold, median | best return, median "
-        "| max abs context r on holds, median |",
-        "|---|---|---|---|---|---|",
+        "| setting | learners | learned balance | trials to balance, median (p90) | wall s to balance, median (p90) "
+        "| kept | robust | noisy hold | best eval return, median | V_max on balance, median "
+        "| max abs context r on balance, median (range) | speed R2 theta + context, median |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, pairs in groups.items():
-        held = [r for r, _ in pairs if r.success]
-        best = statistics.median(r.best_return for r, _ in pairs)
-        corr = [c for r, c in pairs if r.success and not math.isnan(c)]
+    for name, triples in groups.items():
+        recs = [r for r, _, _ in triples]
+        learned = [(r, m, c) for r, m, c in triples if r.learned_balance]
+        trials = [r.learned_balance_trial for r, _, _ in learned]
+        walls = [r.learned_balance_wall_s for r, _, _ in learned]
+        robust = [r.robust_balance for r in recs if r.robust_balance is not None]
+        corr = [c for _, _, c in learned if not math.isnan(c)]
+        r2 = [m["speed_r2"]["theta_context"] for _, m, _ in learned if m["speed_r2"]["theta_context"] is not None]
+        best_eval = [r.best_eval_return for r in recs if math.isfinite(r.best_eval_return)]
         rows.append(
-            f"| {name} | {len(held)}/{len(pairs)} | {_median([r.success_trial for r in held])} "
-            f"| {_median([r.success_trial_total for r in held])} | {best:.1f} "
-            f"| {f'{statistics.median(corr):.2f}' if corr else '-'} |"
+            f"| {name} | {len(recs)} | {len(learned)}/{len(recs)} "
+            f"| {_median(trials)} ({_num(quantile(trials, 0.9), 0)}) | {_median(walls)} ({_num(quantile(walls, 0.9), 0)}) "
+            f"| {sum(r.kept_balance for r in recs)}/{len(recs)} | {f'{sum(robust)}/{len(robust)}' if robust else '-'} "
+            f"| {sum(r.success for r in recs)}/{len(recs)} | {_median(best_eval, 1)} "
+            f"| {_median([m['value_max'] for _, m, _ in learned], 2)} "
+            f"| {_median(corr, 2)} ({f'{min(corr):.2f}-{max(corr):.2f}' if corr else '-'}) | {_median(r2, 2)} |"
         )
     return "\n".join(rows) + "\n"

@@ -1,0 +1,108 @@
+"""A trained CTRNN controller as a file: save one, load it back as a noise-free TorchRL policy."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictSequential
+
+from .cell import CTRNNCell
+from .ctrnn import CTRNNModule
+from .head import ActorCriticHead
+
+__all__ = ["save_policy", "load_policy", "POLICY_FORMAT"]
+
+#: The ``"format"`` entry of a policy file.
+POLICY_FORMAT = "ctrnn_torchrl.policy/1"
+
+
+def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metadata: dict | None = None) -> None:
+    """Writes a ``TensorDictSequential(CTRNNModule, ActorCriticHead)`` policy (as ``BatchedLearners.policy_of`` gives).
+
+    The file holds the network's sizes and settings, its weights, the head's
+    units and action range, and ``metadata`` (e.g. the learner's seed, the
+    trial it was taken at, its noise-free return); :func:`load_policy` reads it
+    back. Written atomically: a kill during the write leaves the previous file.
+    """
+    module, head = policy[0], policy[1]
+    if not isinstance(module, CTRNNModule) or not isinstance(head, ActorCriticHead):
+        raise TypeError(
+            f"save_policy expects TensorDictSequential(CTRNNModule, ActorCriticHead, ...), "
+            f"got {type(module).__name__}, {type(head).__name__}."
+        )
+    cell = module.cell
+    state = {
+        "format": POLICY_FORMAT,
+        "cell": {
+            "input_size": cell.input_size, "hidden_size": cell.hidden_size, "context_size": cell.context_size,
+            "output_size": cell.output_size, "tau": cell.tau.detach().clone().tolist(), "learn_tau": cell.learn_tau,
+            "psi": float(cell.psi[0]), "dt": cell.dt, "feedback": list(cell.feedback),
+        },
+        "weights": {k: v.detach().clone() for k, v in cell.state_dict().items()},
+        "module_keys": {"in_keys": list(module.in_keys), "out_keys": list(module.out_keys)},
+        "head": {
+            "indices": {str(k): list(v) for k, v in head.indices.items()}, "low": head.low, "high": head.high,
+            "in_key": head.in_keys[0], "action_key": head.action_key,
+        },
+        "metadata": dict(metadata or {}),
+    }
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_policy(path: str | os.PathLike) -> TensorDictSequential:
+    """A saved CTRNN controller as a noise-free TorchRL policy: ``TensorDictSequential(CTRNNModule, ActorCriticHead)``.
+
+    It reads ``"observation"`` and the recurrent state and writes
+    ``"action"`` (and ``"state_value"``, the context, ...). An env it runs in
+    needs the module's primer, as for any recurrent TorchRL module:
+
+    Examples:
+        >>> import tempfile, os
+        >>> from ctrnn_torchrl.envs import make_swingup_env
+        >>> from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
+        >>> learners = BatchedLearners([0], LearnerConfig(epochs=1))
+        >>> path = os.path.join(tempfile.mkdtemp(), "policy.pt")
+        >>> save_policy(learners.policy_of(0), path, metadata={"seed": 0})
+        >>> policy = load_policy(path)
+        >>> env = make_swingup_env(max_steps=400)
+        >>> env = env.append_transform(policy[0].make_tensordict_primer())
+        >>> env.rollout(400, policy)["next", "reward"].shape
+        torch.Size([400, 1])
+        >>> policy.metadata["seed"]
+        0
+
+    Raises:
+        ValueError: naming the file, if it is not a policy file of this package.
+    """
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001
+        raise ValueError(f"{path}: not a readable policy file ({type(err).__name__}: {err}).") from None
+    if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a ctrnn_torchrl policy file (no format {POLICY_FORMAT!r}).")
+    c = state["cell"]
+    cell = CTRNNCell(
+        c["input_size"], c["hidden_size"], c["context_size"], c["output_size"], tau=c["tau"],
+        learn_tau=c["learn_tau"], psi=c["psi"], dt=c["dt"], feedback=tuple(c["feedback"]),
+    )
+    cell.load_state_dict(state["weights"])
+    module = CTRNNModule(cell=cell, in_keys=state["module_keys"]["in_keys"], out_keys=state["module_keys"]["out_keys"])
+    h = state["head"]
+    indices = {k: tuple(v) for k, v in h["indices"].items()}
+    action_key = h["action_key"]
+    value_key = next(k for k in indices if k not in (action_key,) and indices[k][1] == 1 and "value" in k)
+    prediction = [k for k in indices if k not in (action_key, value_key)]
+    head = ActorCriticHead(
+        indices[prediction[0]][0] if prediction else None, indices[value_key][0], indices[action_key][0],
+        prediction_size=indices[prediction[0]][1] if prediction else 1, low=h["low"], high=h["high"],
+        in_key=h["in_key"], value_key=value_key, action_key=action_key,
+        **({"prediction_key": prediction[0]} if prediction else {}),
+    )
+    policy = TensorDictSequential(module, head)
+    policy.metadata = state["metadata"]
+    return policy
