@@ -1,0 +1,416 @@
+"""One batched run of swing-up learners as the recipes run it: train, evaluate, log, checkpoint, resume, write.
+
+:class:`SwingUpRun` is what ``recipes/pendulum_swingup.py`` (and the Ray sweep)
+drive: ``N`` learners as one :class:`BatchedLearners`, a noise-free trial of
+every network after every update (the *learned balance* test), per-learner
+records and TorchRL logs, checkpoints a killed run resumes from, and at the end
+the outputs of ``docs/readings.md`` ("What a run writes"): per learner
+``metrics.json``, the paper's figures, ``policy.pt`` (the best noise-free
+network) and ``final_policy.pt``, and one ``summary.md``.
+
+Resuming is strict: a checkpoint written with other seeds, names or settings
+is refused, naming each difference, before anything in the folder changes; only
+the trial budget and the stopping rule may differ. The logs are part of the
+checkpoint: on resume the CSV files are rewritten from it, so every update is
+in them once, whatever moment the previous process was killed at.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from torchrl.record.loggers import get_logger
+
+from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS
+from ..analysis.report import LearnerRecord, write_learner_outputs, write_summary
+from ..modules.policy import save_policy
+from .batched import BatchedLearners
+from .config import LearnerConfig
+
+__all__ = ["SwingUpRun", "RunMismatch", "CheckpointError", "RUN_FORMAT", "LOGGERS"]
+
+#: The ``"format"`` entry of a run checkpoint.
+RUN_FORMAT = "ctrnn_torchrl.run/2"
+#: The TorchRL logger backends a run writes to (``torchrl.record.loggers.get_logger``).
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+
+
+_UNREAD = object()
+
+
+def _crash_point(name: str, count: int) -> None:
+    """Fault injection for the tests: ``CTRNN_TORCHRL_CRASH=<name>:<count>`` kills the process (SIGKILL) there."""
+    spec = os.environ.get("CTRNN_TORCHRL_CRASH")
+    if spec and spec == f"{name}:{count}":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+class RunMismatch(ValueError):
+    """A checkpoint holds a run of other seeds or settings than the ones asked for."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read as a run of this package."""
+
+
+def run_spec(seeds: Sequence[int], names: Sequence[str], config: LearnerConfig, overrides: Sequence[dict]) -> dict:
+    """What identifies a run: its learners (seeds, names, per-learner settings) and every shared setting."""
+    return {
+        "seeds": [int(s) for s in seeds],
+        "names": list(names),
+        "overrides": [dict(o) for o in overrides],
+        "config": dataclasses.asdict(config),
+    }
+
+
+def _differences(saved: dict, asked: dict) -> list[str]:
+    """Each field where two run specs differ, as ``name: checkpoint X, command Y``."""
+    out = []
+    for key in ("seeds", "names", "overrides"):
+        if saved.get(key) != asked.get(key):
+            out.append(f"{key}: checkpoint {saved.get(key)}, command {asked.get(key)}")
+    a, b = saved.get("config", {}), asked.get("config", {})
+    for field in sorted(set(a) | set(b)):
+        if a.get(field, "<absent>") != b.get(field, "<absent>"):
+            out.append(f"{field}: checkpoint {a.get(field, '<absent>')!r}, command {b.get(field, '<absent>')!r}")
+    return out
+
+
+def read_checkpoint(path: Path) -> dict:
+    """A run checkpoint, or :class:`CheckpointError` naming the file, what is wrong and what to do."""
+    advice = f"move {path} aside (or pick another --out) to start the run anew"
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001 - whatever the file holds, the answer is the same
+        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {detail[:160]}); {advice}.") from None
+    if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"{path}: not a run checkpoint of this version (format {found!r}, "
+                              f"expected {RUN_FORMAT!r}); {advice}.")
+    missing = [k for k in ("spec", "learners", "records", "wall_s", "loggers") if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint without {', '.join(missing)}; {advice}.")
+    return state
+
+
+class SwingUpRun:
+    """A batched run of swing-up learners with its records, logs, checkpoints and outputs.
+
+    Args:
+        out: the run's folder (its checkpoint is ``out/checkpoint.pt``).
+        seeds: one seed per learner (distinct names required).
+        config: the shared settings.
+        overrides: per-learner settings (see :class:`BatchedLearners`).
+        names: one name per learner (its output folder); default ``seed<N>``.
+
+    Keyword Args:
+        logger: a TorchRL logger backend of :data:`LOGGERS` (default ``"csv"``;
+            wandb runs offline, mlflow to a local ``file:`` store).
+        checkpoint_every: seconds between checkpoints (and at the end, and on
+            SIGINT / SIGTERM). A killed run resumes from the last one and redoes
+            the updates after it, to the same numbers.
+        write_figures: draw the paper's figures per learner at the end.
+        gifs: also render each learner's best policy as ``swingup.gif``.
+        robust_steps: the length of the final noise-free run for the robust balance.
+        native: passed to :class:`BatchedLearners`.
+
+    Examples:
+        >>> import tempfile
+        >>> from ctrnn_torchrl.learners import LearnerConfig, SwingUpRun
+        >>> run = SwingUpRun(tempfile.mkdtemp(), [0, 1], LearnerConfig(epochs=1, trials_per_update=2),
+        ...                  write_figures=False, progress=False)
+        >>> run.open()
+        >>> run.run(max_trials=4)
+        >>> len(run.records[0].returns), len(run.records[0].evals)  # trials, and one noise-free trial an update
+        (4, 2)
+        >>> summary = run.finish()
+        >>> "Learned balance" in summary
+        True
+    """
+
+    def __init__(
+        self,
+        out: str | os.PathLike,
+        seeds: Sequence[int],
+        config: LearnerConfig,
+        overrides: Sequence[dict] | None = None,
+        names: Sequence[str] | None = None,
+        *,
+        logger: str = "csv",
+        checkpoint_every: float = 60.0,
+        write_figures: bool = True,
+        gifs: bool = False,
+        robust_steps: int = ROBUST_STEPS,
+        progress: bool = True,
+        native: bool = True,
+    ) -> None:
+        seeds = [int(s) for s in seeds]
+        overrides = [dict(o) for o in overrides] if overrides is not None else [{} for _ in seeds]
+        names = list(names) if names is not None else [f"seed{s}" for s in seeds]
+        if len(names) != len(seeds) or len(overrides) != len(seeds):
+            raise ValueError(f"need one name and one override per seed ({len(seeds)}), got {len(names)} and "
+                             f"{len(overrides)}.")
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"two learners would write to one folder and one log: duplicate names {dup}.")
+        if logger not in LOGGERS:
+            raise ValueError(f"logger must be one of {LOGGERS}, got {logger!r}.")
+        if not checkpoint_every >= 0:
+            raise ValueError(f"checkpoint_every must be >= 0 seconds, got {checkpoint_every}.")
+        self.out = Path(out)
+        self.seeds, self.names, self.overrides, self.config = seeds, names, overrides, config
+        self.spec = run_spec(seeds, names, config, overrides)
+        self.logger_type = logger
+        self.checkpoint_every = float(checkpoint_every)
+        self.write_figures, self.gifs = write_figures, gifs
+        self.robust_steps = int(robust_steps)
+        self.progress = progress
+        self.native = native
+        self.learners: BatchedLearners | None = None
+        self.records: list[LearnerRecord] = []
+        self.loggers: list = []
+        self._start = 0.0
+        self._last_save = 0.0
+        self._stop = False
+        self._state = _UNREAD
+        self._saves = 0
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    # ------------------------------------------------------------------ start / resume
+    def check_resumable(self) -> dict | None:
+        """The checkpoint this run would resume from (``None`` if there is none), checked against this run's spec.
+
+        Raises :class:`CheckpointError` or :class:`RunMismatch` without changing anything in the folder.
+        """
+        if not self.checkpoint.exists():
+            self._state = None
+            return None
+        state = read_checkpoint(self.checkpoint)
+        diff = _differences(state["spec"], self.spec)
+        if diff:
+            raise RunMismatch(
+                f"{self.checkpoint} holds a run with other settings ({'; '.join(diff)}); only --max-trials and the "
+                f"--until-* flags may change on a resume: start a new --out for other settings."
+            )
+        self._state = state
+        return state
+
+    def open(self) -> None:
+        """Builds the learners, then resumes from the checkpoint (checked first) or starts afresh."""
+        state = self._state if self._state is not _UNREAD else self.check_resumable()
+        self._state = _UNREAD  # the learners hold it from here
+        self.learners = BatchedLearners(self.seeds, self.config, self.overrides, native=self.native)
+        self.records = [LearnerRecord(n, s, self.learners.configs[k]) for k, (n, s) in enumerate(zip(self.names, self.seeds))]
+        wall0 = 0.0
+        logs = self.out / "logs"
+        if state is None:
+            if logs.exists():  # a fresh run: logs of an earlier one (whose checkpoint is gone) must not mix in
+                shutil.rmtree(logs)
+            logger_states = [None] * len(self.names)
+        else:
+            try:
+                self.learners.load_state_dict(state["learners"])
+            except Exception as err:  # noqa: BLE001
+                raise CheckpointError(f"{self.checkpoint}: its learners do not load ({err}); move it aside to start "
+                                      f"the run anew.") from None
+            self.records = state["records"]
+            wall0 = float(state["wall_s"])
+            logger_states = state["loggers"] if state.get("logger_type") == self.logger_type else [None] * len(self.names)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.loggers = [self._make_logger(name, s) for name, s in zip(self.names, logger_states)]
+        if state is not None and self.logger_type == "csv":
+            for lg in self.loggers:
+                _rewrite_csv(lg)
+        self._start = time.perf_counter() - wall0
+        self._last_save = time.perf_counter()
+
+    def _make_logger(self, name: str, state: dict | None):
+        kwargs = {}
+        if self.logger_type == "wandb":
+            kwargs["wandb_kwargs"] = {"mode": "offline", "project": "ctrnn-torchrl"}
+        if state is not None and self.logger_type in ("csv", "tensorboard", "wandb"):
+            return get_logger(self.logger_type, str(self.out / "logs"), name, state_dict=state, **kwargs)
+        return get_logger(self.logger_type, str(self.out / "logs"), name, **kwargs)
+
+    @property
+    def wall(self) -> float:
+        return time.perf_counter() - self._start
+
+    @property
+    def trial(self) -> int:
+        return self.learners.trial
+
+    # ------------------------------------------------------------------ training
+    def step(self) -> dict:
+        """One update of every learner, its noise-free evaluation, the records and the logs."""
+        learners = self.learners
+        trial = learners.trial
+        result = learners.run_trial()
+        t0 = time.perf_counter()
+        evaluation = learners.evaluate()
+        eval_s = time.perf_counter() - t0
+        wall = self.wall
+        balanced = []
+        for k, rec in enumerate(self.records):
+            rec.record(trial, result, k, wall, collect_s=result["collect_s"], train_s=result["train_s"])
+            balanced.append(rec.record_eval(learners.trial, evaluation[k], learners.params[k], wall, eval_s))
+        updates = learners.trial // learners.trials_per_update
+        for k, (lg, rec) in enumerate(zip(self.loggers, self.records)):
+            if k == len(self.loggers) // 2:
+                _crash_point("logs", updates)  # half the learners' rows written
+            for key, value in rec.scalars().items():
+                lg.log_scalar(key, value, step=learners.trial)
+        result["eval_s"] = eval_s
+        result["balanced"] = balanced
+        return result
+
+    def done(self, max_trials: int, *, until_balanced: bool = False, until_hold: bool = False) -> bool:
+        if self.learners.trial >= max_trials:
+            return True
+        if until_balanced and all(r.learned_balance for r in self.records):
+            return True
+        return until_hold and all(r.success for r in self.records)
+
+    def run(self, max_trials: int, *, until_balanced: bool = False, until_hold: bool = False) -> None:
+        """Updates until ``max_trials`` trials per learner (or every learner balanced / held), checkpointing as it goes.
+
+        SIGINT and SIGTERM end the run at the next update boundary, after a checkpoint.
+        """
+        if not isinstance(max_trials, int) or max_trials < 1:
+            raise ValueError(f"max_trials must be a positive int, got {max_trials!r}.")
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(initial=min(self.learners.trial, max_trials), total=max_trials, desc="trials per learner")
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+        def stop(signum, frame):
+            self._stop = True
+
+        for sig in previous:
+            try:
+                signal.signal(sig, stop)
+            except ValueError:  # not the main thread
+                pass
+        try:
+            while not self._stop and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
+                t0 = time.perf_counter()
+                before = self.learners.trial
+                result = self.step()
+                if time.perf_counter() - self._last_save >= self.checkpoint_every:
+                    self.save()
+                if bar is not None:
+                    bar.update(min(self.learners.trial, max_trials) - min(before, max_trials))
+                    best = max(r.best_eval_return for r in self.records)
+                    bar.set_postfix(balanced_now=sum(result["balanced"]),
+                                    learned=sum(r.learned_balance for r in self.records),
+                                    holds=sum(r.success for r in self.records), best_eval=f"{best:.1f}",
+                                    s_per_update=f"{time.perf_counter() - t0:.3f}")
+        finally:
+            for sig, handler in previous.items():
+                try:
+                    signal.signal(sig, handler)
+                except ValueError:
+                    pass
+            if bar is not None:
+                bar.close()
+            self.save()
+
+    # ------------------------------------------------------------------ saving
+    def save(self) -> None:
+        """Writes the checkpoint atomically (a kill during the write leaves the previous one)."""
+        extra = {
+            "format": RUN_FORMAT,
+            "spec": self.spec,
+            "records": self.records,
+            "wall_s": self.wall,
+            "logger_type": self.logger_type,
+            "loggers": [lg.state_dict() for lg in self.loggers],
+        }
+        self.learners.save(self.checkpoint, extra)
+        self._last_save = time.perf_counter()
+        self._saves += 1
+        _crash_point("save", self._saves)
+
+    def finish(self) -> str:
+        """The final noise-free runs (robust balance), then every output; returns ``summary.md``'s text."""
+        learners = self.learners
+        if self.robust_steps and (learners.native or learners._default_env):
+            long = learners.evaluate(self.robust_steps)
+            last = min(ROBUST_LAST, self.robust_steps)
+            for k, rec in enumerate(self.records):
+                rec.record_robust(long[k], last=last)
+        for k, rec in enumerate(self.records):
+            target = self.out if len(self.records) == 1 else self.out / rec.name
+            write_learner_outputs(rec, target, figures_too=self.write_figures)
+            meta = {"name": rec.name, "seed": rec.seed, "config": dataclasses.asdict(rec.config)}
+            final = learners.policy_of(k)
+            save_policy(final, target / "final_policy.pt",
+                        metadata={**meta, "trials": learners.trial, "eval_return": rec.eval_return,
+                                  "balanced": rec.kept_balance})
+            best = learners.policy_from(rec.best_params) if rec.best_params is not None else final
+            save_policy(best, target / "policy.pt",
+                        metadata={**meta, "trials": rec.best_params_trial or learners.trial,
+                                  "eval_return": _finite_or_none(rec.best_eval_return),
+                                  "balanced": rec.learned_balance})
+            if self.gifs:
+                from ..analysis.animation import write_swingup_gif
+
+                write_swingup_gif(best, target / "swingup.gif", seconds=20.0)
+        text = write_summary(self.records, self.out / "summary.md", config=self.config)
+        for lg in self.loggers:
+            _close(lg)
+        return text
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _rewrite_csv(logger) -> None:
+    """Rewrites a TorchRL ``CSVLogger``'s files from its scalars (restored from a checkpoint), atomically."""
+    exp = logger.experiment
+    for fd in list(exp.files.values()):
+        fd.close()
+    exp.files.clear()
+    folder = Path(exp.log_dir) / "scalars"
+    folder.mkdir(parents=True, exist_ok=True)
+    names = set(exp.scalars)
+    for path in folder.glob("*.csv"):
+        if path.stem not in names:
+            path.unlink()
+    for name, rows in exp.scalars.items():
+        path = folder / f"{name}.csv"
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(f"{step},{float(value)}\n" for step, value in rows))
+        os.replace(tmp, path)
+
+
+def _close(logger) -> None:
+    exp = getattr(logger, "experiment", None)
+    for fd in list(getattr(exp, "files", {}).values()):
+        try:
+            fd.close()
+        except Exception:  # noqa: BLE001
+            pass
+    if hasattr(exp, "files"):
+        exp.files.clear()
+    for name in ("close", "finish"):
+        fn = getattr(exp, name, None)
+        if callable(fn):
+            try:
+                fn()
+            except Exception:  # noqa: BLE001
+                pass
