@@ -339,3 +339,11 @@ def test_penalty_errors():
     td.set("mask", torch.ones(2, 1, dtype=torch.bool))
     with pytest.raises(ValueError, match="mask"):
         apply_failure_penalty(td)
+
+
+@pytest.mark.parametrize("capacity", [0, -3, 2.5])
+def test_a_buffer_without_room_is_refused(capacity):
+    from ctrnn_torchrl.data import ConsolidationReplayBuffer
+
+    with pytest.raises(ValueError, match="capacity must be an int >= 1"):
+        ConsolidationReplayBuffer(capacity=capacity)

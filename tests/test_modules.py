@@ -510,3 +510,16 @@ def test_trial_noise_draws_each_learners_trials_from_its_own_generator():
     single = TrialOUNoise(50, ())
     single.resample(torch.tensor(0.2), gens()[:1])
     assert single.noise.shape == (50,)
+
+
+def test_ctrnn_module_refuses_a_nan_observation_naming_the_key_and_index():
+    from tensordict import TensorDict
+
+    from ctrnn_torchrl.modules import CTRNNModule
+
+    module = CTRNNModule(1, 4, 2, 3, feedback=(1, 2))
+    obs = torch.rand(3, 1)
+    obs[2, 0] = float("nan")
+    td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+    with pytest.raises(ValueError, match=r"non-finite 'observation' at batch index \(2,\)"):
+        module(td)

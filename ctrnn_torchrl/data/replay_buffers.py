@@ -104,6 +104,8 @@ class ConsolidationReplayBuffer(TensorDictReplayBuffer):
         mask_key: NestedKey = "mask",
         **kwargs,
     ) -> None:
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity must be an int >= 1 (trials kept), got capacity={capacity!r}.")
         super().__init__(
             storage=_FilledPartStorage(capacity),
             writer=RewardThresholdWriter(

@@ -254,6 +254,12 @@ class CTRNNModule(TensorDictModuleBase):
         batch = tensordict.shape
         dtype = cell.w_in.dtype
         x = _get(tensordict, in_key, batch + (cell.input_size,), dtype)
+        if not torch._C._functorch.is_functorch_wrapped_tensor(x) and not bool(torch.isfinite(x).all()):
+            bad = torch.nonzero(~torch.isfinite(x).all(-1))[0].tolist()
+            raise ValueError(
+                f"CTRNNModule got a non-finite {in_key!r} at batch index {tuple(bad)}: a NaN or inf input would "
+                f"spread through the recurrent state for the rest of the sequence."
+            )
         is_init = _get(tensordict, init_key, batch + (1,), torch.bool)
         u = _get(tensordict, state_key, batch + (cell.state_size,), dtype, required=False)
         if seq:
