@@ -189,10 +189,12 @@ def test_bad_input_is_an_argparse_error_before_any_folder_is_made(tmp_path, caps
 
 
 def test_recipe_parsers():
-    assert recipe.parse_seeds("0-2,5") == [0, 1, 2, 5]
-    assert recipe._values("20,50") == [20, 50]
-    assert recipe._values("[5,1,1,5,5,5],5.0") == [[5, 1, 1, 5, 5, 5], 5.0]
-    assert recipe._values("best,recent") == ["best", "recent"]
-    assert recipe._label([5, 1, 1]) == "5-1-1"
+    from ctrnn_torchrl.learners import cli
+
+    assert cli.parse_seeds("0-2,5") == [0, 1, 2, 5]
+    assert cli._values("20,50") == [20, 50]
+    assert cli._values("[5,1,1,5,5,5],5.0") == [[5, 1, 1, 5, 5, 5], 5.0]
+    assert cli._values("best,recent") == ["best", "recent"]
+    assert cli._label([5, 1, 1]) == "5-1-1"
     _, run_ = recipe.build(["--seeds", "0-1", "--sweep", "phi=20,50", "--out", "x"])
     assert run_.names == ["seed0_phi20.0", "seed1_phi20.0", "seed0_phi50.0", "seed1_phi50.0"]
