@@ -43,3 +43,42 @@ def test_fused_with_stacked_learners():
     torch.testing.assert_close(fused, ref, atol=1e-12, rtol=0)
     for a, b in zip(g_ref, g_fused):
         torch.testing.assert_close(b, a, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("extra", [{}, {"gate_lambda": 0.7, "gate_normalize": True}, {"recompute_targets": False},
+                                   {"prediction_index": None}])
+def test_native_training_has_the_loss_modules_gradients(extra):
+    """One kernel epoch with Adam's beta1 = 0 and lr = 0 leaves the gradient in exp_avg: compare with autograd."""
+    from ctrnn_torchrl.objectives import CTRNNActorCriticLoss
+    from ctrnn_torchrl.objectives.native_train import native_train_epochs
+
+    torch.manual_seed(0)
+    cells = [CTRNNCell(1, 5, 2, 3, feedback=(1, 2), tau=[5, 1, 1, 3, 3]).double() for _ in range(3)]
+    params = TensorDict.from_modules(*cells, as_module=True)
+    n, m, t = 3, 4, 30
+    mask = torch.ones(n, m, t, dtype=torch.bool)
+    mask[0, 1, 20:] = False  # a trial that ended early
+    mask[1, 3] = False  # padding
+    batch = TensorDict({
+        "observation": torch.rand(n, m, t, 1, dtype=torch.float64), ("next", "observation"): torch.rand(n, m, t, 1, dtype=torch.float64),
+        "action": torch.rand(n, m, t, 1, dtype=torch.float64) * 4 - 2, ("next", "reward"): torch.rand(n, m, t, 1, dtype=torch.float64),
+        "state_value": torch.rand(n, m, t, 1, dtype=torch.float64), "mask": mask}, [n, m, t])
+    kwargs = {k: v for k, v in extra.items() if k in ("prediction_index",)}
+    loss = CTRNNActorCriticLoss(cells[0], phi=torch.tensor([20.0, 50.0, 80.0]), tau_value=torch.tensor([10.0, 5.0, 10.0]),
+                                gate_lambda=extra.get("gate_lambda", 0.0), gate_normalize=extra.get("gate_normalize", False),
+                                recompute_targets=extra.get("recompute_targets", True), action_coeff=3.0,
+                                ensemble_params=params, **kwargs)
+    out = loss(batch)
+    total = out["loss_prediction"] + out["loss_value"] + out["loss_action"]
+    names = ("w_in", "w_rec", "b_hidden", "w_out", "b_out")
+    weights = [params.get(k) for k in names]
+    expected = torch.autograd.grad(total, weights)
+    optimizer = torch.optim.Adam(weights, lr=0.0, betas=(0.0, 0.999))
+    with params.to_module(cells[0]):
+        rate = cells[0].dt / cells[0].tau
+        coef = [1.0 - rate, rate * cells[0].psi, -0.5 * rate * cells[0].psi]
+    reported = native_train_epochs(loss, weights, [c.detach() for c in coef], batch, optimizer, 1)
+    for w, g in zip(weights, expected):
+        torch.testing.assert_close(optimizer.state[w]["exp_avg"], g, atol=1e-10, rtol=1e-8)
+    for key in ("loss_prediction", "loss_value", "loss_action"):
+        assert reported[key] == pytest.approx(float(out[key]), rel=1e-9, abs=1e-12)

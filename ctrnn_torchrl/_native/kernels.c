@@ -19,19 +19,23 @@
 #define REAL float
 #define FN(name) name##_f32
 #define EXP expf
+#define SQRT sqrtf
 #include __FILE__
 #undef REAL
 #undef FN
 #undef EXP
+#undef SQRT
 #define REAL double
 #define FN(name) name##_f64
 #define EXP exp
+#define SQRT sqrt
 #include __FILE__
 #undef REAL
 #undef FN
 #undef EXP
+#undef SQRT
 
-int ctrnn_native_version(void) { return 4; }
+int ctrnn_native_version(void) { return 5; }
 
 /* ---------------------------------------------------------------- pendulum (Eq. 14) */
 
@@ -341,6 +345,16 @@ void FN(scan_backward)(const int64_t *dims, const int64_t *rec, const REAL *x, c
     free(gu);
 }
 
+/* The OU recursion x[r, 0] = eps[r, 0], x[r, t] = a x[r, t - 1] + scale eps[r, t], row by row. */
+void FN(ou_filter)(int64_t rows, int64_t T, const REAL *eps, REAL a, REAL scale, REAL *out) {
+    for (int64_t r = 0; r < rows; r++) {
+        const REAL *e = eps + r * T;
+        REAL *x = out + r * T;
+        x[0] = e[0];
+        for (int64_t t = 1; t < T; t++) x[t] = a * x[t - 1] + scale * e[t];
+    }
+}
+
 /* out[r, t] = sum_{l >= 0} c[r]^l x[r, t + l] over rows [rows, T] (a discounted sum of what is still to come). */
 void FN(discounted_reverse_cumsum)(int64_t rows, int64_t T, const REAL *x, const REAL *c, REAL *out) {
     for (int64_t r = 0; r < rows; r++) {
@@ -350,6 +364,144 @@ void FN(discounted_reverse_cumsum)(int64_t rows, int64_t T, const REAL *x, const
             out[r * T + t] = acc;
         }
     }
+}
+
+
+/* ---------------------------------------------------------------- one update's training, fused
+ * The epochs of Adam on the actor-critic loss of Eqs. 12-13 (CTRNNActorCriticLoss) for each learner:
+ * forward over its trials, the TD error (Eq. 5), the value target V + r_hat (Eq. 12), the gate
+ * sigma(phi A) (Eq. 13, A = r_hat or its lambda-discounted sum, optionally standardised), the
+ * gradients of the three losses (each a mean over the learner's valid steps), BPTT, one Adam step.
+ * dims: E, M, T, I, H, S, R, epochs, P (prediction units), pred_idx (-1 none), value_idx, action_idx,
+ *       gate_normalize, recompute
+ * coefs: prediction_coeff, value_coeff, action_coeff, dt
+ * learner [E, 3]: phi, tau_value, gate_lambda
+ * data: obs [E,M,T,I], next_obs [E,M,T,P], u_real [E,M,T], reward [E,M,T], mask [E,M,T] u8, value0 [E,M,T] or NULL
+ * p: w_in, w_rec, b_h, w_out, b_out (updated in place), decay, gain, offset
+ * adam_m, adam_v: the five weights' Adam moments (updated in place); adam: lr, beta1, beta2, eps, step0
+ * out [E, 6]: the last epoch's loss_prediction, loss_value, loss_action (each before its coefficient),
+ *   sum of r_hat over valid steps, valid steps, max V over valid steps. */
+void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs, const REAL *learner,
+                      const REAL *obs, const REAL *next_obs, const REAL *u_real, const REAL *reward,
+                      const uint8_t *mask, const REAL *value0, REAL **p, REAL **adam_m, REAL **adam_v,
+                      const double *adam, double *out) {
+    const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
+    const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
+    const int64_t normalize = dims[12]; /* dims[13]: recompute (value0 == NULL) */
+    const REAL c_pred = coefs[0], c_value = coefs[1], c_action = coefs[2], dt = coefs[3];
+    const int64_t MT = M * T;
+    REAL *sr = malloc(sizeof(REAL) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(REAL) * MT * H);
+    REAL *sy = malloc(sizeof(REAL) * MT * S), *sprev = malloc(sizeof(REAL) * MT * S);
+    REAL *states = malloc(sizeof(REAL) * MT * S), *act = malloc(sizeof(REAL) * MT * S);
+    REAL *g_act = malloc(sizeof(REAL) * MT * S), *td = malloc(sizeof(REAL) * MT), *adv = malloc(sizeof(REAL) * MT);
+    REAL *u0 = calloc(M * S, sizeof(REAL)), *g_u0 = malloc(sizeof(REAL) * M * S);
+    uint8_t *active = malloc(M);
+    const int64_t sizes[5] = {I * H, R * H, H, H * S, S};
+    REAL *grads[10];
+    for (int k = 0; k < 5; k++) grads[k + 2] = malloc(sizeof(REAL) * sizes[k]);
+    REAL *gcoef = malloc(sizeof(REAL) * 3 * S);
+    grads[7] = gcoef; grads[8] = gcoef + S; grads[9] = gcoef + 2 * S;
+    grads[0] = NULL; grads[1] = g_u0;
+    const double lr = adam[0], b1 = adam[1], b2 = adam[2], eps = adam[3], step0 = adam[4];
+    for (int64_t e = 0; e < E; e++) {
+        const REAL phi = learner[e * 3], tau_v = learner[e * 3 + 1], lam = learner[e * 3 + 2];
+        const REAL k = dt / tau_v;
+        const REAL *ob = obs + e * MT * I, *nob = next_obs + e * MT * P, *ur = u_real + e * MT;
+        const REAL *rw = reward + e * MT, *v0 = value0 ? value0 + e * MT : NULL;
+        const uint8_t *mk = mask + e * MT;
+        double count = 0.0;
+        for (int64_t b = 0; b < M; b++) {
+            active[b] = 0;
+            for (int64_t t = 0; t < T; t++) {
+                if (mk[b * T + t]) { active[b] = 1; count += 1.0; }
+            }
+        }
+        const REAL inv = (REAL)(1.0 / (count > 1.0 ? count : 1.0));
+        REAL *pe[8] = {p[0] + e * sizes[0], p[1] + e * sizes[1], p[2] + e * sizes[2], p[3] + e * sizes[3],
+                       p[4] + e * sizes[4], p[5] + e * S, p[6] + e * S, p[7] + e * S};
+        const int64_t d1[7] = {1, M, T, I, H, S, R};
+        for (int64_t ep = 0; ep < epochs; ep++) {
+            FN(scan_forward)(d1, rec, ob, u0, NULL, active, (const REAL **)pe, states, act, sr, sh, sy, sprev);
+            /* Eq. 5 on the (detached) values, then Eq. 12's target and Eq. 13's gate */
+            double l_pred = 0, l_val = 0, l_act = 0, td_sum = 0, vmax = -INFINITY;
+            for (int64_t b = 0; b < M; b++) {
+                for (int64_t t = 0; t < T; t++) {
+                    const int64_t i = b * T + t;
+                    const REAL m = mk[i] ? (REAL)1 : (REAL)0;
+                    const REAL v = (v0 ? v0[i] : act[i * S + vi]) * m;
+                    const REAL vn = t + 1 < T ? (v0 ? v0[i + 1] : act[(i + 1) * S + vi]) * (mk[i + 1] ? (REAL)1 : (REAL)0)
+                                              : (REAL)0;
+                    td[i] = (((REAL)1 - k) * vn + k * rw[i] * m - v) * m;
+                }
+            }
+            for (int64_t i = 0; i < MT; i++) adv[i] = td[i];
+            if (lam > 0) {
+                const REAL c = ((REAL)1 - k) * lam;
+                for (int64_t b = 0; b < M; b++) {
+                    REAL acc = 0;
+                    for (int64_t t = T - 1; t >= 0; t--) {
+                        acc = td[b * T + t] + c * acc;
+                        adv[b * T + t] = acc * (mk[b * T + t] ? (REAL)1 : (REAL)0);
+                    }
+                }
+            }
+            if (normalize) {
+                double sum = 0, sq = 0;
+                for (int64_t i = 0; i < MT; i++) if (mk[i]) sum += adv[i];
+                const REAL mean = (REAL)(sum / (count > 1.0 ? count : 1.0));
+                for (int64_t i = 0; i < MT; i++) if (mk[i]) { double d = adv[i] - mean; sq += d * d; }
+                REAL sd = (REAL)sqrt(sq / (count > 1.0 ? count : 1.0));
+                if (sd < (REAL)1e-8) sd = (REAL)1e-8;
+                for (int64_t i = 0; i < MT; i++) adv[i] = mk[i] ? (adv[i] - mean) / sd : (REAL)0;
+            }
+            memset(g_act, 0, sizeof(REAL) * MT * S);
+            for (int64_t i = 0; i < MT; i++) {
+                if (!mk[i]) continue;
+                const REAL v = act[i * S + vi];
+                const REAL stored = v0 ? v0[i] : v;
+                const REAL dv = v - (stored + td[i]);
+                const REAL gate = (REAL)1 / ((REAL)1 + EXP(-(phi * adv[i])));
+                const REAL du = act[i * S + ai] - ur[i];
+                l_val += 0.5 * (double)dv * (double)dv;
+                l_act += 0.5 * (double)gate * (double)du * (double)du;
+                g_act[i * S + vi] += c_value * dv * inv;
+                g_act[i * S + ai] += c_action * gate * du * inv;
+                if (pi >= 0) {
+                    for (int64_t q = 0; q < P; q++) {
+                        const REAL dp = act[i * S + pi + q] - nob[i * P + q];
+                        l_pred += 0.5 * (double)dp * (double)dp;
+                        g_act[i * S + pi + q] += c_pred * dp * inv;
+                    }
+                }
+                td_sum += td[i];
+                if (v > vmax) vmax = v;
+            }
+            if (ep == epochs - 1) {
+                const double n = count > 1.0 ? count : 1.0;
+                out[e * 6 + 0] = l_pred / n; out[e * 6 + 1] = l_val / n; out[e * 6 + 2] = l_act / n;
+                out[e * 6 + 3] = td_sum; out[e * 6 + 4] = count; out[e * 6 + 5] = vmax;
+            }
+            FN(scan_backward)(d1, rec, ob, NULL, active, (const REAL **)pe, act, sr, sh, sy, sprev, NULL, g_act, grads);
+            /* Adam (torch.optim.Adam's update, no weight decay) */
+            const double step = step0 + (double)ep + 1.0;
+            const double bc1 = 1.0 - pow(b1, step), bc2s = sqrt(1.0 - pow(b2, step));
+            const REAL step_size = (REAL)(lr / bc1), rb2s = (REAL)bc2s, reps = (REAL)eps;
+            const REAL omb1 = (REAL)(1.0 - b1), rb2 = (REAL)b2, omb2 = (REAL)(1.0 - b2);
+            for (int kq = 0; kq < 5; kq++) {
+                REAL *w = pe[kq], *mm = adam_m[kq] + e * sizes[kq], *vv = adam_v[kq] + e * sizes[kq];
+                const REAL *g = grads[kq + 2];
+                for (int64_t q = 0; q < sizes[kq]; q++) {
+                    mm[q] = mm[q] + omb1 * (g[q] - mm[q]);
+                    vv[q] = vv[q] * rb2 + omb2 * (g[q] * g[q]);
+                    const REAL denom = SQRT(vv[q]) / rb2s + reps;
+                    w[q] = w[q] - step_size * (mm[q] / denom);
+                }
+            }
+        }
+    }
+    free(sr); free(sh); free(sy); free(sprev); free(states); free(act); free(g_act); free(td); free(adv);
+    free(u0); free(g_u0); free(active); free(gcoef);
+    for (int k = 0; k < 5; k++) free(grads[k + 2]);
 }
 
 /* Elementwise logistic sigmoid, the same code for every element. */

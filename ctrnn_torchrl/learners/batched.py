@@ -14,11 +14,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
 from .. import _native
-from ..analysis.metrics import is_hold, trial_mask
+from ..analysis.metrics import is_balanced, is_hold, trial_mask
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
+from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
 from .rollout import cell_weights, native_rollout, swingup_kernel_env
 
@@ -76,6 +77,10 @@ class BatchedLearners:
             reproduce; ``False`` runs ``env.rollout`` and the torch BPTT). The
             native paths compute each learner alone, so a learner's numbers do
             not depend on its batch-mates.
+        evaluate_every_update: after every update, run each learner's network
+            noise-free from rest (:meth:`evaluate`) and return it with the
+            update's results (``"evaluation"``, ``"balanced"``); always on with
+            ``config.keep_balance``.
 
     Examples:
         >>> learners = BatchedLearners([0, 1], LearnerConfig(epochs=2))
@@ -92,6 +97,7 @@ class BatchedLearners:
         *,
         env_factory: Callable[[int], EnvBase] | None = None,
         native: bool = True,
+        evaluate_every_update: bool = False,
     ) -> None:
         config = config or LearnerConfig()
         n = len(seeds)
@@ -153,6 +159,8 @@ class BatchedLearners:
         self._kernel_env = swingup_kernel_env(self.env) if native and _native.available() else None
         self.native = self._kernel_env is not None
         self._eval_envs: dict[int, EnvBase] = {}
+        self.evaluate_every_update = evaluate_every_update
+        self._kept: list | None = None  # keep_balance: each learner's last balanced (params, Adam moments, trial)
         self.loss = CTRNNActorCriticLoss(
             self.module,
             phi=per("phi"),
@@ -172,6 +180,7 @@ class BatchedLearners:
             fused=True,
         )
         self.loss.set_keys(reward=TRAIN_REWARD)
+        self.native_train = False
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
         # Stepped once a trial; a constant factor 1 unless lr_end is set.
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
@@ -187,6 +196,7 @@ class BatchedLearners:
         ]
         # Noise streams apart from the weight initialisation, one per learner.
         self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
+        self.native_train = self._native_train_ok()
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
         self.sigma_decay_trials = per("sigma_decay_trials")
         self.param_start = per("param_noise")
@@ -296,8 +306,19 @@ class BatchedLearners:
         return torch.stack(padded, 0)
 
     def train(self, latest: TensorDictBase | None = None) -> dict:
-        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials (and its ``latest`` one)."""
+        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials (and its ``latest`` one).
+
+        Where the native kernels are built (and ``learn_tau`` is off), the
+        epochs run as one native call per update: the loss of
+        :class:`~ctrnn_torchrl.objectives.CTRNNActorCriticLoss` (the same
+        terms, the same gradients to float rounding: ``tests/test_fused.py``)
+        and :class:`torch.optim.Adam`'s update, whose state it keeps in
+        ``self.optimizer``. Otherwise the loss module and the optimizer run
+        once an epoch.
+        """
         batch = self._training_batch(latest)
+        if self.native_train:
+            return self._train_native(batch)
         for _ in range(self.config.epochs):
             out = self.loss(batch)
             total = out["loss_prediction"] + out["loss_value"] + out["loss_action"]
@@ -305,6 +326,25 @@ class BatchedLearners:
             total.backward()
             self.optimizer.step()
         return {k: float(v.detach()) for k, v in out.items()}
+
+    _WEIGHTS = ("w_in", "w_rec", "b_hidden", "w_out", "b_out")
+
+    def _native_train_ok(self) -> bool:
+        group = self.optimizer.param_groups[0]
+        plain_adam = (
+            type(self.optimizer) is torch.optim.Adam and len(self.optimizer.param_groups) == 1
+            and group["weight_decay"] == 0 and not group["amsgrad"] and not group["maximize"]
+            and not group.get("capturable", False)
+        )
+        trainable = {k for k, v in self.params.items(True, True) if isinstance(v, torch.nn.Parameter)}
+        return self.native and plain_adam and trainable == set(self._WEIGHTS) and self.loss.fused
+
+    def _train_native(self, batch: TensorDictBase) -> dict:
+        """All epochs of one update in the native kernels (see :meth:`train`)."""
+        params = [self.params.get(name) for name in self._WEIGHTS]
+        with self.params.to_module(self.module.cell):
+            coef = cell_weights(self.module.cell)[5:]
+        return native_train_epochs(self.loss, params, coef, batch, self.optimizer, self.config.epochs)
 
     def run_trial(self) -> dict:
         """Collect -> penalise -> offer to the databases -> train, for every learner.
@@ -330,10 +370,59 @@ class BatchedLearners:
         mask = rollout.get("mask")
         returns = (reward * mask).sum(-1)
         holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
-        return {
+        out = {
             "returns": returns, "stored": stored, "holds": holds, "rollout": rollout, "losses": losses,
             "collect_s": t1 - t0, "train_s": t2 - t1,
         }
+        if self.evaluate_every_update or self.config.keep_balance:
+            t3 = time.perf_counter()
+            evaluation = self.evaluate()
+            balanced = self.balanced(evaluation)
+            if self.config.keep_balance:
+                evaluation, balanced = self._keep_balance(evaluation, balanced)
+            out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
+        return out
+
+    @staticmethod
+    def balanced(trials: TensorDictBase) -> torch.Tensor:
+        """Which noise-free trials ``[N, T]`` are balanced (:func:`~ctrnn_torchrl.analysis.metrics.is_balanced`)."""
+        theta = trials.get(("next", "truth", "theta"), None)
+        if theta is None:
+            raise KeyError("the balance test reads the true angle ('next', 'truth', 'theta'): the env has none.")
+        return is_balanced(theta.squeeze(-1), trials.get("mask"), trials.get(("next", "terminated")).squeeze(-1))
+
+    def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor):
+        """``keep_balance``: a learner whose network balanced keeps it unless the update keeps it balanced.
+
+        An update that loses the balance is undone for that learner (its
+        weights and Adam moments go back to its last balanced network, whose
+        noise-free trial is reported); an update that keeps it is accepted.
+        """
+        if self._kept is None:
+            self._kept = [None] * self.n
+        evaluation = evaluation.clone()
+        balanced = balanced.clone()
+        state = self.optimizer.state
+        named = [(key, p) for key, p in self.params.items(True, True) if isinstance(p, torch.nn.Parameter)]
+        for k in range(self.n):
+            if balanced[k]:
+                moments = {
+                    (key, name): v[k].clone()
+                    for key, p in named for name, v in state.get(p, {}).items() if torch.is_tensor(v) and v.dim()
+                }
+                self._kept[k] = {"params": self.params[k].detach().clone(), "moments": moments,
+                                 "trial": evaluation[k].clone()}
+            elif self._kept[k] is not None:
+                kept = self._kept[k]
+                with torch.no_grad():
+                    self.params[k].update_(kept["params"])
+                    for key, p in named:
+                        for name in state.get(p, {}):
+                            if (key, name) in kept["moments"]:
+                                state[p][name][k].copy_(kept["moments"][(key, name)])
+                evaluation[k] = kept["trial"]
+                balanced[k] = True
+        return evaluation, balanced
 
     @torch.no_grad()
     def evaluate(self, steps: int | None = None) -> TensorDictBase:
@@ -403,6 +492,7 @@ class BatchedLearners:
             "scheduler": self.scheduler.state_dict(),
             "buffers": [b.state_dict() for b in self.buffers],
             "generators": [g.get_state() for g in self.generators],
+            "kept": self._kept,
             "seeds": self.seeds,
             "config": dataclasses.asdict(self.config),
         }
@@ -419,6 +509,7 @@ class BatchedLearners:
             b.load_state_dict(s)
         for g, s in zip(self.generators, state["generators"]):
             g.set_state(s)
+        self._kept = state.get("kept")
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Writes a checkpoint atomically (a kill during the write leaves the previous one)."""

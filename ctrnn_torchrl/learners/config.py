@@ -21,7 +21,7 @@ _RULES = {
     "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
     "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
-    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent")), "train_latest": ("bool",),
+    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent")), "train_latest": ("bool",), "keep_balance": ("bool",),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
     "reward_power": ("float", 0, False), "full_observation": ("bool",), "max_steps": ("int", 1),
     "integrator": ("choice", ("rk4", "euler")),
@@ -147,6 +147,7 @@ class LearnerConfig:
     train_trials: int = 10
     train_on: str = "best"
     train_latest: bool = False
+    keep_balance: bool = False
     trials_per_update: int = 1
     capacity: int = 2000
     failure_penalty_steps: int = 5

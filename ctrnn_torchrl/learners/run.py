@@ -210,7 +210,8 @@ class SwingUpRun:
         """Builds the learners, then resumes from the checkpoint (checked first) or starts afresh."""
         state = self._state if self._state is not _UNREAD else self.check_resumable()
         self._state = _UNREAD  # the learners hold it from here
-        self.learners = BatchedLearners(self.seeds, self.config, self.overrides, native=self.native)
+        self.learners = BatchedLearners(self.seeds, self.config, self.overrides, native=self.native,
+                                        evaluate_every_update=True)
         self.records = [LearnerRecord(n, s, self.learners.configs[k]) for k, (n, s) in enumerate(zip(self.names, self.seeds))]
         wall0 = 0.0
         logs = self.out / "logs"
@@ -256,10 +257,8 @@ class SwingUpRun:
         """One update of every learner, its noise-free evaluation, the records and the logs."""
         learners = self.learners
         trial = learners.trial
-        result = learners.run_trial()
-        t0 = time.perf_counter()
-        evaluation = learners.evaluate()
-        eval_s = time.perf_counter() - t0
+        result = learners.run_trial()  # with its noise-free evaluation (evaluate_every_update)
+        evaluation, eval_s = result["evaluation"], result["eval_s"]
         wall = self.wall
         balanced = []
         for k, rec in enumerate(self.records):
@@ -271,7 +270,6 @@ class SwingUpRun:
                 _crash_point("logs", updates)  # half the learners' rows written
             for key, value in rec.scalars().items():
                 lg.log_scalar(key, value, step=learners.trial)
-        result["eval_s"] = eval_s
         result["balanced"] = balanced
         return result
 

@@ -9,6 +9,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from .. import _native
+
 __all__ = ["TrialOUNoise"]
 
 
@@ -88,9 +90,14 @@ class TrialOUNoise(TensorDictModuleBase):
         a = self.decay
         scale = math.sqrt(1.0 - a * a)
         x = torch.empty_like(eps)
-        x[..., 0] = eps[..., 0]
-        for t in range(1, steps):  # x[t] = a x[t-1] + sqrt(1 - a^2) eps[t], unit stationary variance
-            x[..., t] = a * x[..., t - 1] + scale * eps[..., t]
+        lib = _native.library()
+        if lib is not None and eps.dtype == torch.float32:  # the same recursion in one native loop
+            eps = eps.contiguous()
+            lib.ou_filter_f32(eps.numel() // steps, steps, _native.ptr(eps), a, scale, _native.ptr(x))
+        else:
+            x[..., 0] = eps[..., 0]
+            for t in range(1, steps):  # x[t] = a x[t-1] + sqrt(1 - a^2) eps[t], unit stationary variance
+                x[..., t] = a * x[..., t - 1] + scale * eps[..., t]
         sigma = torch.as_tensor(sigma, dtype=x.dtype)
         if sigma.dim():
             sigma = sigma.reshape(*self.batch_size[:1], *[1] * len(rest), 1)

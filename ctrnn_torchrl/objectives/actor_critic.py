@@ -232,7 +232,8 @@ class CTRNNActorCriticLoss(LossModule):
         u_real = (action - self.action_low) / (self.action_high - self.action_low)
         advantage = td_error
         if bool((self.gate_lambda > 0).any()):
-            discount = ((1.0 - self.dt / self.tau_value) * self.gate_lambda).expand_as(td_error)[..., 0]
+            dtype = td_error.dtype
+            discount = ((1.0 - self.dt / self.tau_value.to(dtype)) * self.gate_lambda.to(dtype)).expand_as(td_error)[..., 0]
             advantage = discounted_reverse_cumsum(td_error, discount) * maskf
         if self.gate_normalize:
             advantage = _standardise(advantage, maskf, self.n_ens)

@@ -1,0 +1,105 @@
+"""All the epochs of one update of :class:`CTRNNActorCriticLoss` + :class:`torch.optim.Adam`, in one native call.
+
+For a 16-unit network, an epoch of the loss module and the optimizer is a few
+hundred small torch ops (about 2 ms of dispatch) around a few microseconds of
+arithmetic per trial. :func:`native_train_epochs` runs the same epochs in the
+native kernels (:mod:`ctrnn_torchrl._native`, ``train_epochs``): per learner,
+the forward scan over its trials, the TD error (Eq. 5), the value target
+(Eq. 12), the gate of Eq. 13 (with the loss's ``gate_lambda`` and
+``gate_normalize``), the gradients of the three mean losses, BPTT and Adam's
+update, in float32 or float64. It is the loss module's arithmetic, checked
+against it (``tests/test_fused.py``: the gradients of the loss module by
+autograd and of the kernel agree to 1e-10 in float64), and every learner is
+computed alone, in order: its numbers do not depend on its batch-mates.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from .. import _native
+from .actor_critic import CTRNNActorCriticLoss
+
+__all__ = ["native_train_epochs"]
+
+
+def native_train_epochs(
+    loss: CTRNNActorCriticLoss,
+    params: Sequence[torch.Tensor],
+    coef: Sequence[torch.Tensor],
+    batch: TensorDictBase,
+    optimizer: torch.optim.Adam,
+    epochs: int,
+) -> dict:
+    """``epochs`` steps of ``optimizer`` on ``loss(batch)``, in place, for stacked learners ``[N, ...]``.
+
+    Args:
+        loss: the loss module (its coefficients, indices, keys, ``phi``,
+            ``tau_value``, ``gate_lambda``, ``gate_normalize``, ``recompute_targets``).
+        params: the five stacked weights ``w_in, w_rec, b_hidden, w_out, b_out``
+            (``[N, ...]``, contiguous; updated in place), the optimizer's parameters.
+        coef: the leak coefficients of Eq. 10, ``decay, gain, offset`` (``[N, S]``).
+        batch: the trials ``[N, M, T]`` with the loss's keys and ``"mask"``.
+        optimizer: a plain :class:`torch.optim.Adam` over ``params`` (its state and
+            step count are read and updated; ``lr`` is the group's current one).
+        epochs: the number of Adam steps.
+
+    Returns:
+        the last epoch's losses as the loss module reports them (before that step).
+    """
+    lib = _native.library()
+    if lib is None:
+        raise RuntimeError("the native kernels are not built.")
+    cell = loss.cell
+    keys = loss.tensor_keys
+    dtype = params[0].dtype
+    suffix = "f64" if dtype == torch.float64 else "f32"
+    state = optimizer.state
+    for p in params:
+        if p not in state or "exp_avg" not in state[p]:
+            state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}
+    step0 = float(state[params[0]]["step"])
+    group = optimizer.param_groups[0]
+    mask = batch.get(keys.mask).reshape(batch.batch_size)
+    obs = batch.get(keys.observation).to(dtype).contiguous()
+    next_obs = batch.get(("next", keys.observation)).to(dtype).contiguous()
+    action = batch.get(keys.action).squeeze(-1)
+    u_real = ((action - loss.action_low) / (loss.action_high - loss.action_low)).to(dtype).contiguous()
+    reward = batch.get(("next", keys.reward)).squeeze(-1).to(dtype).contiguous()
+    value0 = None if loss.recompute_targets else batch.get(keys.value).squeeze(-1).to(dtype).contiguous()
+    n, m, t = mask.shape
+
+    def per(value):
+        return torch.as_tensor(value, dtype=dtype).reshape(-1).expand(n)
+
+    learner = torch.stack([per(loss.phi), per(loss.tau_value), per(loss.gate_lambda)], -1).contiguous()
+    pred = -1 if loss.prediction_index is None else loss.prediction_index
+    dims = _native.int_array([n, m, t, obs.shape[-1], cell.hidden_size, cell.state_size, len(cell._rec_idx), epochs,
+                              next_obs.shape[-1], pred, loss.value_index, loss.action_index, int(loss.gate_normalize),
+                              int(loss.recompute_targets)])
+    coefs = torch.tensor([loss.prediction_coeff, loss.value_coeff, loss.action_coeff, loss.dt], dtype=dtype)
+    adam = torch.tensor([group["lr"], *group["betas"], group["eps"], step0], dtype=torch.float64)
+    out = torch.zeros(n, 6, dtype=torch.float64)
+    mask8 = mask.to(torch.uint8).contiguous()
+    coef = [c.to(dtype).contiguous() for c in coef]
+    with torch.no_grad():
+        getattr(lib, f"train_epochs_{suffix}")(
+            _native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(coefs), _native.ptr(learner), _native.ptr(obs),
+            _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0),
+            _native.ptr_array([p.data for p in params] + coef),
+            _native.ptr_array([state[p]["exp_avg"] for p in params]),
+            _native.ptr_array([state[p]["exp_avg_sq"] for p in params]), _native.ptr(adam), _native.ptr(out),
+        )
+        for p in params:
+            state[p]["step"] += epochs
+    optimizer._opt_called = True  # an optimizer step happened (what an lr scheduler checks)
+    steps = out[:, 4].sum().clamp_min(1.0)
+    return {
+        "loss_prediction": float(loss.prediction_coeff * out[:, 0].sum()) if loss.prediction_index is not None else 0.0,
+        "loss_value": float(loss.value_coeff * out[:, 1].sum()),
+        "loss_action": float(loss.action_coeff * out[:, 2].sum()),
+        "td_error": float(out[:, 3].sum() / steps),
+        "value_max": float(out[:, 5].max()),
+    }
