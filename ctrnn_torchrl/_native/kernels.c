@@ -17,20 +17,24 @@
 #include <stdlib.h>
 
 #define REAL float
+#define REAL_IS_FLOAT 1
 #define FN(name) name##_f32
 #define EXP expf
 #define SQRT sqrtf
 #include __FILE__
 #undef REAL
+#undef REAL_IS_FLOAT
 #undef FN
 #undef EXP
 #undef SQRT
 #define REAL double
+#define REAL_IS_FLOAT 0
 #define FN(name) name##_f64
 #define EXP exp
 #define SQRT sqrt
 #include __FILE__
 #undef REAL
+#undef REAL_IS_FLOAT
 #undef FN
 #undef EXP
 #undef SQRT
@@ -149,7 +153,7 @@ void rollout(const int64_t *dims, const int64_t *rec, const double *envp, const 
                 step_f32(I, H, S, R, rec, obs, u, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, r, hid, y);
                 for (int64_t k = 0; k < S; k++) {
                     o_nstate[i * S + k] = u[k];
-                    o_act[i * S + k] = 1.0f / (1.0f + expf(-u[k]));
+                    o_act[i * S + k] = sig_f32(u[k]);
                 }
                 float act = low + span * o_act[i * S + ai];
                 act = act + nz[step < NL ? step : NL - 1];
@@ -190,25 +194,49 @@ void rollout(const int64_t *dims, const int64_t *rec, const double *envp, const 
 
 #else /* ------------------------------------------------ the scan, for REAL = float, double */
 
-static inline REAL FN(sig)(REAL x) { return (REAL)1 / ((REAL)1 + EXP(-x)); }
+#if REAL_IS_FLOAT
+/* exp for float by Cody-Waite reduction and Cephes' polynomial (within ~1 ulp of expf), written in plain
+ * arithmetic so that the compiler can vectorise the loops that call it: a vector lane computes exactly what
+ * the scalar code does. */
+static inline float FN(exp)(float x) {
+    x = x > 88.3762626647949f ? 88.3762626647949f : (x < -87.3365478515625f ? -87.3365478515625f : x);
+    float n = floorf(x * 1.44269504088896341f + 0.5f);
+    float r = x - n * 0.693359375f;
+    r = r - n * -2.12194440e-4f;
+    float z = r * r;
+    float y = ((((1.9875691500e-4f * r + 1.3981999507e-3f) * r + 8.3334519073e-3f) * r + 4.1665795894e-2f) * r
+               + 1.6666665459e-1f) * r + 5.0000001201e-1f;
+    y = y * z + r + 1.0f;
+    int32_t bits = ((int32_t)n + 127) << 23;
+    float scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return y * scale;
+}
+#else
+static inline double FN(exp)(double x) { return exp(x); }
+#endif
 
-/* One step of Eqs. 6, 8, 10 for one trial: u <- offset + decay u + gain y. Saves r, h, y. */
+static inline REAL FN(sig)(REAL x) { return (REAL)1 / ((REAL)1 + FN(exp)(-x)); }
+
+/* One step of Eqs. 6, 8, 10 for one trial: u <- offset + decay u + gain y. Saves r, h, y.
+ * The loops run over the outputs innermost (each output's sum in the order of its inputs). */
 static inline void FN(step)(int64_t I, int64_t H, int64_t S, int64_t R, const int64_t *rec, const REAL *x, REAL *u,
                             const REAL *w_in, const REAL *w_rec, const REAL *b_h, const REAL *w_out,
                             const REAL *b_out, const REAL *decay, const REAL *gain, const REAL *offset,
                             REAL *r, REAL *h, REAL *y) {
-    for (int64_t k = 0; k < R; k++) r[k] = FN(sig)(u[rec[k]]);
-    for (int64_t j = 0; j < H; j++) {
-        REAL d = b_h[j];
-        for (int64_t i = 0; i < I; i++) d = d + x[i] * w_in[i * H + j];
-        for (int64_t k = 0; k < R; k++) d = d + r[k] * w_rec[k * H + j];
-        h[j] = FN(sig)(d);
-    }
-    for (int64_t s = 0; s < S; s++) {
-        REAL z = b_out[s];
-        for (int64_t j = 0; j < H; j++) z = z + h[j] * w_out[j * S + s];
-        y[s] = FN(sig)(z);
-    }
+    REAL d[H > 0 ? H : 1], z[S > 0 ? S : 1];
+    for (int64_t k = 0; k < R; k++) r[k] = u[rec[k]];
+    for (int64_t k = 0; k < R; k++) r[k] = FN(sig)(r[k]);
+    for (int64_t j = 0; j < H; j++) d[j] = b_h[j];
+    for (int64_t i = 0; i < I; i++)
+        for (int64_t j = 0; j < H; j++) d[j] = d[j] + x[i] * w_in[i * H + j];
+    for (int64_t k = 0; k < R; k++)
+        for (int64_t j = 0; j < H; j++) d[j] = d[j] + r[k] * w_rec[k * H + j];
+    for (int64_t j = 0; j < H; j++) h[j] = FN(sig)(d[j]);
+    for (int64_t s = 0; s < S; s++) z[s] = b_out[s];
+    for (int64_t j = 0; j < H; j++)
+        for (int64_t s = 0; s < S; s++) z[s] = z[s] + h[j] * w_out[j * S + s];
+    for (int64_t s = 0; s < S; s++) y[s] = FN(sig)(z[s]);
     for (int64_t s = 0; s < S; s++) u[s] = (offset[s] + decay[s] * u[s]) + gain[s] * y[s];
 }
 
@@ -262,13 +290,17 @@ void FN(scan_backward)(const int64_t *dims, const int64_t *rec, const REAL *x, c
     const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
     const int64_t nacc = I * H + R * H + H + H * S + 4 * S;
     double *acc = malloc(sizeof(double) * (nacc > 0 ? nacc : 1));
-    REAL *gu = malloc(sizeof(REAL) * (2 * S + H + 2));
-    REAL *gy = gu + S, *gh = gy + S + 1;
+    REAL *gu = malloc(sizeof(REAL) * (2 * S + H + R + 3 + H * S + H * R));
+    REAL *gy = gu + S, *gh = gy + S + 1, *gr = gh + H + 1, *w_out_t = gr + R + 1, *w_rec_t = w_out_t + H * S;
     REAL *g_x = g[0], *g_u0 = g[1];
     for (int64_t e = 0; e < E; e++) {
         const REAL *w_in = p[0] + e * I * H, *w_rec = p[1] + e * R * H;
         const REAL *w_out = p[3] + e * H * S;
         const REAL *decay = p[5] + e * S, *gain = p[6] + e * S;
+        for (int64_t j = 0; j < H; j++) {
+            for (int64_t s = 0; s < S; s++) w_out_t[s * H + j] = w_out[j * S + s];
+            for (int64_t k = 0; k < R; k++) w_rec_t[j * R + k] = w_rec[k * H + j];
+        }
         double *a_w_in = acc, *a_w_rec = a_w_in + I * H, *a_b_h = a_w_rec + R * H, *a_w_out = a_b_h + H;
         double *a_b_out = a_w_out + H * S, *a_decay = a_b_out + S, *a_gain = a_decay + S, *a_offset = a_gain + S;
         memset(acc, 0, sizeof(double) * nacc);
@@ -295,11 +327,10 @@ void FN(scan_backward)(const int64_t *dims, const int64_t *rec, const REAL *x, c
                     gu[s] = gs;
                 }
                 for (int64_t s = 0; s < S; s++) gy[s] = gu[s] * (gain[s] * (y[s] * ((REAL)1 - y[s])));
-                for (int64_t j = 0; j < H; j++) {
-                    REAL v = 0;
-                    for (int64_t s = 0; s < S; s++) v = v + gy[s] * w_out[j * S + s];
-                    gh[j] = v * (h[j] * ((REAL)1 - h[j]));
-                }
+                for (int64_t j = 0; j < H; j++) gh[j] = 0;
+                for (int64_t s = 0; s < S; s++)
+                    for (int64_t j = 0; j < H; j++) gh[j] = gh[j] + gy[s] * w_out_t[s * H + j];
+                for (int64_t j = 0; j < H; j++) gh[j] = gh[j] * (h[j] * ((REAL)1 - h[j]));
                 for (int64_t s = 0; s < S; s++) {
                     a_decay[s] += (double)gu[s] * (double)prev[s];
                     a_gain[s] += (double)gu[s] * (double)y[s];
@@ -323,11 +354,10 @@ void FN(scan_backward)(const int64_t *dims, const int64_t *rec, const REAL *x, c
                 }
                 /* dL/du(t): the leak, and the recurrent inputs of Eq. 6 */
                 for (int64_t s = 0; s < S; s++) gu[s] = gu[s] * decay[s];
-                for (int64_t k = 0; k < R; k++) {
-                    REAL v = 0;
-                    for (int64_t j = 0; j < H; j++) v = v + gh[j] * w_rec[k * H + j];
-                    gu[rec[k]] = gu[rec[k]] + v * (r[k] * ((REAL)1 - r[k]));
-                }
+                for (int64_t k = 0; k < R; k++) gr[k] = 0;
+                for (int64_t j = 0; j < H; j++)
+                    for (int64_t k = 0; k < R; k++) gr[k] = gr[k] + gh[j] * w_rec_t[j * R + k];
+                for (int64_t k = 0; k < R; k++) gu[rec[k]] = gu[rec[k]] + gr[k] * (r[k] * ((REAL)1 - r[k]));
                 if (reset && reset[i]) memset(gu, 0, sizeof(REAL) * S);
             }
             memcpy(g_u0 + tb * S, gu, sizeof(REAL) * S);
