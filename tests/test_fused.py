@@ -82,3 +82,32 @@ def test_native_training_has_the_loss_modules_gradients(extra):
         torch.testing.assert_close(optimizer.state[w]["exp_avg"], g, atol=1e-10, rtol=1e-8)
     for key in ("loss_prediction", "loss_value", "loss_action"):
         assert reported[key] == pytest.approx(float(out[key]), rel=1e-9, abs=1e-12)
+
+
+def test_learners_in_simd_lanes_compute_what_they_compute_one_by_one():
+    """The lane kernel (16 float32 learners side by side) is the scalar kernel's arithmetic, bit for bit."""
+    import copy
+
+    from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
+    from ctrnn_torchrl.learners.rollout import cell_weights
+    from ctrnn_torchrl.objectives.native_train import native_train_epochs
+
+    learners = BatchedLearners(list(range(18)), LearnerConfig(epochs=2, train_trials=4, trials_per_update=2,
+                                                              gate_lambda=0.5))
+    for _ in range(3):
+        learners.run_trial()
+    batch = learners._training_batch()
+    results = []
+    for lanes in (True, False):
+        params = copy.deepcopy(learners.params)
+        weights = [params.get(k) for k in learners._WEIGHTS]
+        optimizer = torch.optim.Adam(weights, lr=0.01)
+        for w, w0 in zip(weights, [learners.params.get(k) for k in learners._WEIGHTS]):
+            optimizer.state[w] = {k: v.clone() for k, v in learners.optimizer.state[w0].items()}
+        with params.to_module(learners.module.cell):
+            coef = cell_weights(learners.module.cell)[5:]
+        losses = native_train_epochs(learners.loss, weights, coef, batch, optimizer, 5, lanes=lanes)
+        results.append((weights, [optimizer.state[w]["exp_avg_sq"] for w in weights], losses))
+    for a, b in zip(results[0][0] + results[0][1], results[1][0] + results[1][1]):
+        assert torch.equal(a, b)
+    assert results[0][2] == results[1][2]

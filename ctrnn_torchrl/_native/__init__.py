@@ -35,7 +35,7 @@ import torch
 __all__ = ["library", "available", "ptr", "SOURCE"]
 
 SOURCE = Path(__file__).with_name("kernels.c")
-_FLAGS = ["-O3", "-ffp-contract=off", "-march=native", "-shared", "-fPIC"]
+_FLAGS = ["-O3", "-ffp-contract=off", "-fno-trapping-math", "-march=native", "-mprefer-vector-width=512", "-shared", "-fPIC"]
 _lib = None
 _tried = False
 
@@ -90,10 +90,11 @@ def _declare(lib) -> None:
         getattr(lib, f"ou_filter_{suffix}").argtypes = [i64, i64, _P, real, real, _P]
     lib.pendulum_advance.argtypes = [i64, _P, _P, _P, f64, f64, f64, i64, i64]
     lib.rollout.argtypes = [_P] * 6
+    lib.train_epochs_lanes_f32.argtypes = [_P] * 15
     for name in ("scan_forward_f32", "scan_forward_f64", "scan_backward_f32", "scan_backward_f64",
                  "sigmoid_f32", "sigmoid_f64", "discounted_reverse_cumsum_f32", "discounted_reverse_cumsum_f64",
                  "train_epochs_f32", "train_epochs_f64", "ou_filter_f32", "ou_filter_f64",
-                 "pendulum_advance", "rollout"):
+                 "pendulum_advance", "rollout", "train_epochs_lanes_f32"):
         getattr(lib, name).restype = None
 
 

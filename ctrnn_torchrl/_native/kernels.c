@@ -39,7 +39,246 @@
 #undef EXP
 #undef SQRT
 
-int ctrnn_native_version(void) { return 5; }
+int ctrnn_native_version(void) { return 6; }
+
+/* ---------------------------------------------------------------- train_epochs across learners in SIMD lanes
+ * The same arithmetic as train_epochs_f32, in the same order, with LANES learners side by side: lane l of
+ * group g is learner g * LANES + l. Every lane computes what the scalar code computes for its learner (the
+ * compiler vectorises the loops over lanes; there is no operation across lanes), so the results are the
+ * scalar path's bit for bit, and a learner's numbers still do not depend on its batch-mates. */
+#define LANES 16
+#define LOOP for (int l = 0; l < LANES; l++)
+
+void train_epochs_lanes_f32(const int64_t *dims, const int64_t *rec, const float *coefs, const float *learner,
+                            const float *obs, const float *next_obs, const float *u_real, const float *reward,
+                            const uint8_t *mask, const float *value0, float **p, float **adam_m, float **adam_v,
+                            const double *adam, double *out) {
+    const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
+    const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
+    const int64_t normalize = dims[12];
+    const float c_pred = coefs[0], c_value = coefs[1], c_action = coefs[2], dt = coefs[3];
+    const int64_t MT = M * T;
+    const int64_t sizes[5] = {I * H, R * H, H, H * S, S};
+    const int64_t nw = sizes[0] + sizes[1] + sizes[2] + sizes[3] + sizes[4];
+    const double lr = adam[0], b1 = adam[1], b2 = adam[2], eps = adam[3], step0 = adam[4];
+    typedef float lane_t[LANES];
+    typedef double dlane_t[LANES];
+    /* lane-major copies of one group's weights, Adam moments, leak coefficients and data */
+    lane_t *w = malloc(sizeof(lane_t) * nw), *am = malloc(sizeof(lane_t) * nw), *av = malloc(sizeof(lane_t) * nw);
+    lane_t *coef = malloc(sizeof(lane_t) * 3 * S);
+    lane_t *ob = malloc(sizeof(lane_t) * MT * I), *nob = malloc(sizeof(lane_t) * MT * (P > 0 ? P : 1));
+    lane_t *ur = malloc(sizeof(lane_t) * MT), *rw = malloc(sizeof(lane_t) * MT), *mk = malloc(sizeof(lane_t) * MT);
+    lane_t *v0 = value0 ? malloc(sizeof(lane_t) * MT) : NULL;
+    lane_t *sr = malloc(sizeof(lane_t) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(lane_t) * MT * H);
+    lane_t *sy = malloc(sizeof(lane_t) * MT * S), *sprev = malloc(sizeof(lane_t) * MT * S);
+    lane_t *act = malloc(sizeof(lane_t) * MT * S), *g_act = malloc(sizeof(lane_t) * MT * S);
+    lane_t *td = malloc(sizeof(lane_t) * MT), *adv = malloc(sizeof(lane_t) * MT);
+    lane_t *u = malloc(sizeof(lane_t) * S), *d = malloc(sizeof(lane_t) * H), *z = malloc(sizeof(lane_t) * S);
+    lane_t *gu = malloc(sizeof(lane_t) * S), *gy = malloc(sizeof(lane_t) * S), *gh = malloc(sizeof(lane_t) * H);
+    lane_t *gr = malloc(sizeof(lane_t) * (R > 0 ? R : 1));
+    dlane_t *acc = malloc(sizeof(dlane_t) * (nw + 3 * S));
+    lane_t *w_in = w, *w_rec = w_in + sizes[0], *b_h = w_rec + sizes[1], *w_out = b_h + sizes[2], *b_out = w_out + sizes[3];
+    lane_t *decay = coef, *gain = coef + S, *offset = coef + 2 * S;
+    for (int64_t g0 = 0; g0 < E; g0 += LANES) {
+        int live[LANES];
+        lane_t phi, kk, lam, inv;
+        double count[LANES];
+        LOOP live[l] = g0 + l < E;
+        /* gather */
+        LOOP {
+            const int64_t e = live[l] ? g0 + l : g0;
+            int64_t off = 0;
+            for (int q = 0; q < 5; q++) {
+                for (int64_t c = 0; c < sizes[q]; c++) {
+                    w[off + c][l] = live[l] ? p[q][e * sizes[q] + c] : 0.0f;
+                    am[off + c][l] = live[l] ? adam_m[q][e * sizes[q] + c] : 0.0f;
+                    av[off + c][l] = live[l] ? adam_v[q][e * sizes[q] + c] : 0.0f;
+                }
+                off += sizes[q];
+            }
+            for (int q = 0; q < 3; q++)
+                for (int64_t s = 0; s < S; s++) coef[q * S + s][l] = p[5 + q][e * S + s];
+            phi[l] = learner[e * 3];
+            kk[l] = dt / learner[e * 3 + 1];
+            lam[l] = learner[e * 3 + 2];
+            count[l] = 0.0;
+            for (int64_t i = 0; i < MT; i++) {
+                const int on = live[l] && mask[e * MT + i];
+                mk[i][l] = on ? 1.0f : 0.0f;
+                if (on) count[l] += 1.0;
+                for (int64_t c = 0; c < I; c++) ob[i * I + c][l] = obs[(e * MT + i) * I + c];
+                for (int64_t c = 0; c < P; c++) nob[i * P + c][l] = next_obs[(e * MT + i) * P + c];
+                ur[i][l] = u_real[e * MT + i];
+                rw[i][l] = reward[e * MT + i];
+                if (v0) v0[i][l] = value0[e * MT + i];
+            }
+            inv[l] = (float)(1.0 / (count[l] > 1.0 ? count[l] : 1.0));
+        }
+        for (int64_t ep = 0; ep < epochs; ep++) {
+            /* forward (Eqs. 6, 8, 10, 11), from the reset state */
+            for (int64_t b = 0; b < M; b++) {
+                for (int64_t s = 0; s < S; s++) LOOP u[s][l] = 0.0f;
+                for (int64_t t = 0; t < T; t++) {
+                    const int64_t i = b * T + t;
+                    lane_t *r = sr + i * R, *h = sh + i * H, *y = sy + i * S, *pv = sprev + i * S, *x = ob + i * I;
+                    for (int64_t s = 0; s < S; s++) LOOP pv[s][l] = u[s][l];
+                    for (int64_t q = 0; q < R; q++) LOOP r[q][l] = sig_f32(u[rec[q]][l]);
+                    for (int64_t j = 0; j < H; j++) LOOP d[j][l] = b_h[j][l];
+                    for (int64_t c = 0; c < I; c++)
+                        for (int64_t j = 0; j < H; j++) LOOP d[j][l] = d[j][l] + x[c][l] * w_in[c * H + j][l];
+                    for (int64_t q = 0; q < R; q++)
+                        for (int64_t j = 0; j < H; j++) LOOP d[j][l] = d[j][l] + r[q][l] * w_rec[q * H + j][l];
+                    for (int64_t j = 0; j < H; j++) LOOP h[j][l] = sig_f32(d[j][l]);
+                    for (int64_t s = 0; s < S; s++) LOOP z[s][l] = b_out[s][l];
+                    for (int64_t j = 0; j < H; j++)
+                        for (int64_t s = 0; s < S; s++) LOOP z[s][l] = z[s][l] + h[j][l] * w_out[j * S + s][l];
+                    for (int64_t s = 0; s < S; s++) LOOP y[s][l] = sig_f32(z[s][l]);
+                    for (int64_t s = 0; s < S; s++)
+                        LOOP u[s][l] = (offset[s][l] + decay[s][l] * u[s][l]) + gain[s][l] * y[s][l];
+                    for (int64_t s = 0; s < S; s++) LOOP act[i * S + s][l] = sig_f32(u[s][l]);
+                }
+            }
+            /* Eq. 5, the gate's input */
+            for (int64_t i = 0; i < MT; i++) {
+                const int last = (i % T) == T - 1;
+                LOOP {
+                    const float m = mk[i][l];
+                    const float v = (v0 ? v0[i][l] : act[i * S + vi][l]) * m;
+                    const float vn = last ? 0.0f : (v0 ? v0[i + 1][l] : act[(i + 1) * S + vi][l]) * mk[i + 1][l];
+                    td[i][l] = ((1.0f - kk[l]) * vn + kk[l] * rw[i][l] * m - v) * m;
+                    adv[i][l] = td[i][l];
+                }
+            }
+            LOOP {
+                if (lam[l] > 0) {
+                    const float c = (1.0f - kk[l]) * lam[l];
+                    for (int64_t b = 0; b < M; b++) {
+                        float a = 0;
+                        for (int64_t t = T - 1; t >= 0; t--) {
+                            a = td[b * T + t][l] + c * a;
+                            adv[b * T + t][l] = a * mk[b * T + t][l];
+                        }
+                    }
+                }
+            }
+            if (normalize) {
+                LOOP {
+                    double sum = 0, sq = 0;
+                    for (int64_t i = 0; i < MT; i++) if (mk[i][l] != 0.0f) sum += adv[i][l];
+                    const float mean = (float)(sum / (count[l] > 1.0 ? count[l] : 1.0));
+                    for (int64_t i = 0; i < MT; i++) if (mk[i][l] != 0.0f) { double dd = adv[i][l] - mean; sq += dd * dd; }
+                    float sd = (float)sqrt(sq / (count[l] > 1.0 ? count[l] : 1.0));
+                    if (sd < 1e-8f) sd = 1e-8f;
+                    for (int64_t i = 0; i < MT; i++) adv[i][l] = mk[i][l] != 0.0f ? (adv[i][l] - mean) / sd : 0.0f;
+                }
+            }
+            /* the gradients of the three mean losses (Eqs. 12-13) w.r.t. the activations */
+            double l_pred[LANES], l_val[LANES], l_act[LANES], td_sum[LANES], vmax[LANES];
+            LOOP { l_pred[l] = l_val[l] = l_act[l] = td_sum[l] = 0; vmax[l] = -INFINITY; }
+            for (int64_t i = 0; i < MT; i++) {
+                for (int64_t s = 0; s < S; s++) LOOP g_act[i * S + s][l] = 0.0f;
+                LOOP {
+                    if (mk[i][l] == 0.0f) continue;
+                    const float v = act[i * S + vi][l];
+                    const float stored = v0 ? v0[i][l] : v;
+                    const float dv = v - (stored + td[i][l]);
+                    const float gate = 1.0f / (1.0f + exp_f32(-(phi[l] * adv[i][l])));
+                    const float du = act[i * S + ai][l] - ur[i][l];
+                    l_val[l] += 0.5 * (double)dv * (double)dv;
+                    l_act[l] += 0.5 * (double)gate * (double)du * (double)du;
+                    g_act[i * S + vi][l] += c_value * dv * inv[l];
+                    g_act[i * S + ai][l] += c_action * gate * du * inv[l];
+                    if (pi >= 0) {
+                        for (int64_t q = 0; q < P; q++) {
+                            const float dp = act[i * S + pi + q][l] - nob[i * P + q][l];
+                            l_pred[l] += 0.5 * (double)dp * (double)dp;
+                            g_act[i * S + pi + q][l] += c_pred * dp * inv[l];
+                        }
+                    }
+                    td_sum[l] += td[i][l];
+                    if (v > vmax[l]) vmax[l] = v;
+                }
+            }
+            if (ep == epochs - 1) {
+                LOOP {
+                    if (!live[l]) continue;
+                    const int64_t e = g0 + l;
+                    const double n = count[l] > 1.0 ? count[l] : 1.0;
+                    out[e * 6 + 0] = l_pred[l] / n; out[e * 6 + 1] = l_val[l] / n; out[e * 6 + 2] = l_act[l] / n;
+                    out[e * 6 + 3] = td_sum[l]; out[e * 6 + 4] = count[l]; out[e * 6 + 5] = vmax[l];
+                }
+            }
+            /* BPTT, each trial from its last step; the weight gradients summed over trials, then time, in double */
+            for (int64_t c = 0; c < nw + 3 * S; c++) LOOP acc[c][l] = 0.0;
+            dlane_t *a_w_in = acc, *a_w_rec = a_w_in + sizes[0], *a_b_h = a_w_rec + sizes[1], *a_w_out = a_b_h + sizes[2];
+            dlane_t *a_b_out = a_w_out + sizes[3];
+            for (int64_t b = 0; b < M; b++) {
+                for (int64_t s = 0; s < S; s++) LOOP gu[s][l] = 0.0f;
+                for (int64_t t = T - 1; t >= 0; t--) {
+                    const int64_t i = b * T + t;
+                    lane_t *r = sr + i * R, *h = sh + i * H, *y = sy + i * S, *x = ob + i * I;
+                    for (int64_t s = 0; s < S; s++) LOOP {
+                        const float a = act[i * S + s][l];
+                        gu[s][l] = gu[s][l] + g_act[i * S + s][l] * (a * (1.0f - a));
+                    }
+                    for (int64_t s = 0; s < S; s++) LOOP gy[s][l] = gu[s][l] * (gain[s][l] * (y[s][l] * (1.0f - y[s][l])));
+                    for (int64_t j = 0; j < H; j++) LOOP gh[j][l] = 0.0f;
+                    for (int64_t s = 0; s < S; s++)
+                        for (int64_t j = 0; j < H; j++) LOOP gh[j][l] = gh[j][l] + gy[s][l] * w_out[j * S + s][l];
+                    for (int64_t j = 0; j < H; j++) LOOP gh[j][l] = gh[j][l] * (h[j][l] * (1.0f - h[j][l]));
+                    /* (the leak coefficients are not trained here: their gradients are not needed) */
+                    for (int64_t s = 0; s < S; s++) LOOP a_b_out[s][l] += (double)gy[s][l];
+                    for (int64_t j = 0; j < H; j++) {
+                        for (int64_t s = 0; s < S; s++) LOOP a_w_out[j * S + s][l] += (double)h[j][l] * (double)gy[s][l];
+                        LOOP a_b_h[j][l] += (double)gh[j][l];
+                    }
+                    for (int64_t q = 0; q < R; q++)
+                        for (int64_t j = 0; j < H; j++) LOOP a_w_rec[q * H + j][l] += (double)r[q][l] * (double)gh[j][l];
+                    for (int64_t c = 0; c < I; c++)
+                        for (int64_t j = 0; j < H; j++) LOOP a_w_in[c * H + j][l] += (double)x[c][l] * (double)gh[j][l];
+                    for (int64_t s = 0; s < S; s++) LOOP gu[s][l] = gu[s][l] * decay[s][l];
+                    for (int64_t q = 0; q < R; q++) LOOP gr[q][l] = 0.0f;
+                    for (int64_t j = 0; j < H; j++)
+                        for (int64_t q = 0; q < R; q++) LOOP gr[q][l] = gr[q][l] + gh[j][l] * w_rec[q * H + j][l];
+                    for (int64_t q = 0; q < R; q++) LOOP {
+                        gu[rec[q]][l] = gu[rec[q]][l] + gr[q][l] * (r[q][l] * (1.0f - r[q][l]));
+                    }
+                }
+            }
+            /* Adam */
+            const double step = step0 + (double)ep + 1.0;
+            const double bc1 = 1.0 - pow(b1, step), bc2s = sqrt(1.0 - pow(b2, step));
+            const float step_size = (float)(lr / bc1), rb2s = (float)bc2s, reps = (float)eps;
+            const float omb1 = (float)(1.0 - b1), rb2 = (float)b2, omb2 = (float)(1.0 - b2);
+            for (int64_t c = 0; c < nw; c++) LOOP {
+                const float gq = (float)acc[c][l];
+                am[c][l] = am[c][l] + omb1 * (gq - am[c][l]);
+                av[c][l] = av[c][l] * rb2 + omb2 * (gq * gq);
+                const float denom = sqrtf(av[c][l]) / rb2s + reps;
+                w[c][l] = w[c][l] - step_size * (am[c][l] / denom);
+            }
+        }
+        /* scatter */
+        LOOP {
+            if (!live[l]) continue;
+            const int64_t e = g0 + l;
+            int64_t off = 0;
+            for (int q = 0; q < 5; q++) {
+                for (int64_t c = 0; c < sizes[q]; c++) {
+                    p[q][e * sizes[q] + c] = w[off + c][l];
+                    adam_m[q][e * sizes[q] + c] = am[off + c][l];
+                    adam_v[q][e * sizes[q] + c] = av[off + c][l];
+                }
+                off += sizes[q];
+            }
+        }
+    }
+    free(w); free(am); free(av); free(coef); free(ob); free(nob); free(ur); free(rw); free(mk); free(v0);
+    free(sr); free(sh); free(sy); free(sprev); free(act); free(g_act); free(td); free(adv);
+    free(u); free(d); free(z); free(gu); free(gy); free(gh); free(gr); free(acc);
+}
+#undef LOOP
+
 
 /* ---------------------------------------------------------------- pendulum (Eq. 14) */
 
@@ -490,7 +729,7 @@ void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs
                 const REAL v = act[i * S + vi];
                 const REAL stored = v0 ? v0[i] : v;
                 const REAL dv = v - (stored + td[i]);
-                const REAL gate = (REAL)1 / ((REAL)1 + EXP(-(phi * adv[i])));
+                const REAL gate = (REAL)1 / ((REAL)1 + FN(exp)(-(phi * adv[i])));
                 const REAL du = act[i * S + ai] - ur[i];
                 l_val += 0.5 * (double)dv * (double)dv;
                 l_act += 0.5 * (double)gate * (double)du * (double)du;

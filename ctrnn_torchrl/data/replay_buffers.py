@@ -136,22 +136,43 @@ class ConsolidationReplayBuffer(TensorDictReplayBuffer):
 
     def all_trials(self) -> TensorDictBase:
         """All stored trials ``[len(self), max_steps]``, in the order they were offered (a copy)."""
-        stored = self._stored()
-        return stored[stored.get(TRIAL_INDEX_KEY)[:, 0].argsort()]
+        order = self._order()
+        return self._take(order)
 
-    def best(self, k: int) -> TensorDictBase:
+    def recent(self, k: int) -> TensorDictBase:
+        """The (at most) ``k`` stored trials offered last, in the order they were offered (a copy)."""
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"k must be a positive int, got k={k!r}.")
+        return self._take(self._order()[-k:])
+
+    def best(self, k: int, *, since: int | None = None) -> TensorDictBase:
         """The (at most) ``k`` stored trials with the highest totals, best first (a copy).
 
-        Ties go to the trial offered first.
+        Ties go to the trial offered first. With ``since``, only the trials
+        offered at or after that index (``"trial_index"``) are candidates, e.g.
+        ``since=rb.trials_offered - 100`` for the best of the last 100 offered
+        (all of them if none is that recent).
         """
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive int, got k={k!r}.")
-        stored = self._stored()
-        order = stored.get(TRIAL_INDEX_KEY)[:, 0].argsort()
-        totals = stored.get(TOTAL_REWARD_KEY)[order, 0, 0]
-        return stored[order[totals.argsort(descending=True, stable=True)[:k]]]
+        order = self._order()
+        if since is not None:
+            recent = order[self._column(TRIAL_INDEX_KEY)[order] >= since]
+            order = recent if recent.numel() else order
+        totals = self._column(TOTAL_REWARD_KEY)[order]
+        return self._take(order[totals.argsort(descending=True, stable=True)[:k]])
 
-    def _stored(self) -> TensorDictBase:
+    def _column(self, key) -> torch.Tensor:
+        """One scalar per stored trial (its first step's ``key``), read from the storage without copying trials."""
+        value = self.storage._storage.get(key)[: len(self)]
+        return value.reshape(value.shape[0], -1)[:, 0]
+
+    def _order(self) -> torch.Tensor:
+        """Storage slots of the stored trials, in the order they were offered."""
         if not len(self):
             raise RuntimeError(f"The {type(self).__name__} holds no trial yet.")
-        return self[:]
+        return self._column(TRIAL_INDEX_KEY).argsort()
+
+    def _take(self, slots: torch.Tensor) -> TensorDictBase:
+        """The trials at storage ``slots``, as ``self[slots]`` would give (a copy)."""
+        return self.storage._storage[slots].clone()

@@ -199,6 +199,10 @@ class BatchedLearners:
         self.native_train = self._native_train_ok()
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
         self.sigma_decay_trials = per("sigma_decay_trials")
+        self.sigma_after_hold = torch.tensor(
+            [float("nan") if c.sigma_after_hold is None else c.sigma_after_hold for c in self.configs]
+        )
+        self.held = torch.zeros(n, dtype=torch.bool)  # which learners have had a noisy hold
         self.param_start = per("param_noise")
         self.param_end = torch.tensor(
             [c.param_noise if c.param_noise_end is None else c.param_noise_end for c in self.configs]
@@ -206,9 +210,16 @@ class BatchedLearners:
         self.reward_power = per("reward_power")
 
     def sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's exploration std (output units) at ``trial``."""
+        """Each learner's exploration std (output units) at ``trial``.
+
+        The linear schedule from ``sigma_start`` to ``sigma_end``; with
+        ``sigma_after_hold`` set, a learner that has had a noisy hold explores
+        with at most that std from then on.
+        """
         frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
-        return self.sigma_start + frac * (self.sigma_end - self.sigma_start)
+        sigma = self.sigma_start + frac * (self.sigma_end - self.sigma_start)
+        return torch.where(self.held & ~torch.isnan(self.sigma_after_hold),
+                           torch.minimum(sigma, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), sigma)
 
     @torch.no_grad()
     def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
@@ -292,7 +303,12 @@ class BatchedLearners:
         """Each learner's chosen stored trials (and ``latest``), padded (mask false) to one width: ``[N, M, T]``."""
         parts = []
         for k, (buf, cfg) in enumerate(zip(self.buffers, self.configs)):
-            chosen = buf.best(cfg.train_trials) if cfg.train_on == "best" else buf.all_trials()[-cfg.train_trials :]
+            if cfg.train_on == "best":
+                chosen = buf.best(cfg.train_trials)
+            elif cfg.train_on == "best_recent":  # the best of the trials offered in the database's window
+                chosen = buf.best(cfg.train_trials, since=buf.trials_offered - (cfg.threshold_window or 100))
+            else:
+                chosen = buf.recent(cfg.train_trials)
             chosen = chosen.select(*LOSS_KEYS)
             parts.append(chosen if latest is None else torch.cat([chosen, self._own(latest, k).select(*LOSS_KEYS)], 0))
         width = max(p.shape[0] for p in parts)
@@ -370,6 +386,7 @@ class BatchedLearners:
         mask = rollout.get("mask")
         returns = (reward * mask).sum(-1)
         holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
+        self.held |= holds.reshape(self.n, -1).any(-1)
         out = {
             "returns": returns, "stored": stored, "holds": holds, "rollout": rollout, "losses": losses,
             "collect_s": t1 - t0, "train_s": t2 - t1,
@@ -493,6 +510,7 @@ class BatchedLearners:
             "buffers": [b.state_dict() for b in self.buffers],
             "generators": [g.get_state() for g in self.generators],
             "kept": self._kept,
+            "held": self.held.clone(),
             "seeds": self.seeds,
             "config": dataclasses.asdict(self.config),
         }
@@ -510,6 +528,7 @@ class BatchedLearners:
         for g, s in zip(self.generators, state["generators"]):
             g.set_state(s)
         self._kept = state.get("kept")
+        self.held = state.get("held", torch.zeros(self.n, dtype=torch.bool)).clone()
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Writes a checkpoint atomically (a kill during the write leaves the previous one)."""

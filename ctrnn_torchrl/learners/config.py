@@ -16,12 +16,12 @@ _RULES = {
     "psi": ("float", 0, False), "learn_tau": ("bool",), "tau_value": ("float", 0, False), "phi": ("float", 0, False),
     "gate_lambda": ("float", 0, True, 1), "gate_normalize": ("bool",), "recompute_targets": ("bool",),
     "prediction_coeff": ("float", 0, True), "value_coeff": ("float", 0, True), "action_coeff": ("float", 0, True),
-    "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True), "sigma_decay_trials": ("int", 1),
+    "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True), "sigma_decay_trials": ("int", 1), "sigma_after_hold": ("opt", ("float", 0, True)),
     "noise_correlation": ("float", 0, False), "param_noise": ("float", 0, True),
     "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
     "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
-    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent")), "train_latest": ("bool",), "keep_balance": ("bool",),
+    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "keep_balance": ("bool",),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
     "reward_power": ("float", 0, False), "full_observation": ("bool",), "max_steps": ("int", 1),
     "integrator": ("choice", ("rk4", "euler")),
@@ -87,8 +87,10 @@ class LearnerConfig:
     exceeds ``threshold_ratio`` x the best total of past trials, all of them
     (``threshold_window=None``, the paper) or the last ``threshold_window``.
     Training (Sec. 2.3): ``epochs`` Adam steps per update at ``lr`` on the
-    ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals
-    or the most ``"recent"`` (all of them while there are fewer), plus, with
+    ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals,
+    the most ``"recent"`` (all of them while there are fewer), or the
+    ``"best_recent"``: the best of those offered within the last
+    ``threshold_window`` (100 without one) trials, plus, with
     ``train_latest`` (a deviation from the paper, which trains on the database
     only), the trials just collected, stored or not: on them Eq. 13's gate
     ``sigma(phi r_hat)`` grades the policy's own noisy actions. With
@@ -134,6 +136,7 @@ class LearnerConfig:
     sigma_start: float = 0.2
     sigma_end: float = 0.05
     sigma_decay_trials: int = 800
+    sigma_after_hold: float | None = None
     noise_correlation: float = 5.0
     param_noise: float = 0.0
     param_noise_end: float | None = None
@@ -190,7 +193,7 @@ class LearnerConfig:
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
 PER_LEARNER = (
     "phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
-    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda",
+    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda", "sigma_after_hold",
 )
 
 _PRESETS: dict[str, LearnerConfig] = {

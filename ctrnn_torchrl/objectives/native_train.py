@@ -32,6 +32,8 @@ def native_train_epochs(
     batch: TensorDictBase,
     optimizer: torch.optim.Adam,
     epochs: int,
+    *,
+    lanes: bool = True,
 ) -> dict:
     """``epochs`` steps of ``optimizer`` on ``loss(batch)``, in place, for stacked learners ``[N, ...]``.
 
@@ -45,6 +47,8 @@ def native_train_epochs(
         optimizer: a plain :class:`torch.optim.Adam` over ``params`` (its state and
             step count are read and updated; ``lr`` is the group's current one).
         epochs: the number of Adam steps.
+        lanes: run float32 learners 16 at a time in SIMD lanes (default) rather
+            than one by one; the results are the same bit for bit.
 
     Returns:
         the last epoch's losses as the loss module reports them (before that step).
@@ -85,7 +89,9 @@ def native_train_epochs(
     mask8 = mask.to(torch.uint8).contiguous()
     coef = [c.to(dtype).contiguous() for c in coef]
     with torch.no_grad():
-        getattr(lib, f"train_epochs_{suffix}")(
+        # float32 learners side by side in SIMD lanes (the same arithmetic as one by one, bit for bit)
+        kernel = lib.train_epochs_lanes_f32 if suffix == "f32" and n > 1 and lanes else getattr(lib, f"train_epochs_{suffix}")
+        kernel(
             _native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(coefs), _native.ptr(learner), _native.ptr(obs),
             _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0),
             _native.ptr_array([p.data for p in params] + coef),
