@@ -1,54 +1,146 @@
-"""Wall time per update of N learners run as one batch, against N = 1 measured in the same run.
+"""Wall time per update of N learners run as one batch, against N = 1 and against the floor, measured in one run.
 
-    python benchmarks/learners.py [--trials 4] [--sizes 1 4 16 64] [--per-update 1 16] [--threads 1]
+    python benchmarks/learners.py [--updates 5] [--sizes 1 16] [--per-update 16] [--epochs 30] [--threads 1]
 
 Each size builds ``BatchedLearners(range(N))`` on the default preset with
-``trials_per_update`` K for each ``--per-update`` value, warms up with one
-update, then times ``--trials`` updates (collection of K trials per learner +
-database + 30 epochs of BPTT). Target (issue 7): N = 16 costs <= 2x the wall
-time of N = 1. The last column is the cost of one learner's trial: K > 1
-spreads one update over K trials.
+``trials_per_update`` K, runs updates until every database holds its
+``train_trials`` trials (a full training batch), then times ``--updates``
+updates (collection of K trials per learner + database + ``--epochs`` epochs of
+BPTT + the noise-free evaluation). Beside each figure it prints the **floor**:
+the same collection and the same epochs as the bare native kernels on inputs
+built beforehand (one ``rollout`` call, one ``train_epochs`` call: no TorchRL,
+no per-op dispatch, no Python between steps), and the ratio ours / floor.
+
+Targets (issue 13): one learner's update at K = 16 <= 0.05 s (collection <= 15
+ms, training <= 35 ms); N = 16 <= 2x the wall time of N = 1; ours / floor <=
+1.5. The native kernels' first build (a C compile, cached across runs under
+``~/.cache/ctrnn_torchrl``) is timed separately in a fresh cache.
 """
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import torch
 
+from ctrnn_torchrl import _native
 from ctrnn_torchrl.learners import PRESETS, BatchedLearners
+from ctrnn_torchrl.learners.rollout import cell_weights, native_rollout
+from ctrnn_torchrl.objectives.native_train import native_train_epochs
 
 
-def time_per_update(n: int, k: int, trials: int) -> tuple[float, float, float]:
-    learners = BatchedLearners(list(range(n)), PRESETS["default"].replace(trials_per_update=k))
-    learners.run_trial()
-    wall = collect = train = 0.0
-    for _ in range(trials):
+def build_time() -> float:
+    """Seconds to compile and load the native kernels in an empty cache (a fresh process)."""
+    with tempfile.TemporaryDirectory() as cache:
+        code = "import time; t = time.perf_counter(); from ctrnn_torchrl import _native; " \
+               "assert _native.available(); print(time.perf_counter() - t)"
+        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "CTRNN_TORCHRL_CACHE": cache},
+                             capture_output=True, text=True, check=True)
+        return float(out.stdout.split()[-1])
+
+
+def _best(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def measure(n: int, k: int, epochs: int, updates: int) -> dict:
+    config = PRESETS["default"].replace(trials_per_update=k, epochs=epochs)
+    learners = BatchedLearners(list(range(n)), config, evaluate_every_update=True)
+    while min(len(b) for b in learners.buffers) < config.train_trials:
+        learners.run_trial()
+    wall = collect = train = evaluate = 0.0
+    for _ in range(updates):
         t0 = time.perf_counter()
         result = learners.run_trial()
         wall += time.perf_counter() - t0
         collect += result["collect_s"]
         train += result["train_s"]
-    return wall / trials, collect / trials, train / trials
+        evaluate += result["eval_s"]
+    out = {"wall": wall / updates, "collect": collect / updates, "train": train / updates, "eval": evaluate / updates}
+    # The floor: the bare kernels on inputs prepared beforehand.
+    cell = learners.module.cell
+    with learners.params.to_module(cell):
+        weights = cell_weights(cell)
+    spec = learners._kernel_env
+    noise = learners.noise.noise.clone()
+    keys = {"observation": "observation", "state": "recurrent_state_ctrnn", "output": "ctrnn_output",
+            "context": "ctrnn_context", "prediction": "predicted_observation", "value": "state_value", "action": "action"}
+    lib = _native.library()
+    # the rollout kernel alone (its outputs preallocated inside native_rollout are part of the call;
+    # the tensordict assembly is not: time the C call through a minimal wrapper)
+    out["collect_floor"] = _best(lambda: _rollout_kernel_only(lib, spec, cell, weights, noise, config), 5)
+    batch = learners._training_batch()
+    params = [learners.params.get(name).detach().clone() for name in learners._WEIGHTS]
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    out["train_floor"] = _best(lambda: native_train_epochs(learners.loss, params, weights[5:], batch, optimizer, epochs),
+                               3)
+    del keys
+    return out
+
+
+def _rollout_kernel_only(lib, spec, cell, weights, noise, config) -> None:
+    """One ``rollout`` kernel call with every buffer already allocated (the collection floor)."""
+    cache = _rollout_kernel_only.__dict__.setdefault("cache", {})
+    key = (spec["batch_size"], config.max_steps)
+    if key not in cache:
+        n = weights[0].shape[0]
+        total = 1
+        for s in spec["batch_size"]:
+            total *= s
+        k, T, S = total // n, config.max_steps, cell.state_size
+        f32, u8, i64 = torch.float32, torch.uint8, torch.int64
+        shape = (n, k, T)
+        outs = [torch.empty(*shape, 1, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
+                torch.empty(*shape, S, dtype=f32), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=i64),
+                torch.empty(*shape, dtype=f32), torch.empty(*shape, S, dtype=f32), torch.empty(*shape, S, dtype=f32),
+                torch.empty(*shape, dtype=f32), torch.empty(*shape, 1, dtype=f32), torch.empty(*shape, dtype=f32),
+                torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
+                torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8)]
+        dims = _native.int_array([n, k, T, 1, cell.hidden_size, S, len(cell._rec_idx), 1, 2, noise.shape[-1],
+                                  spec["max_steps"], spec["substeps"], spec["integrator"], spec["mapping"], 0])
+        a, b, h, inertia, max_torque = spec["params"]
+        envp = torch.tensor([a, b, h, inertia, max_torque, 0.0, -2.0, 2.0, 2 * torch.pi], dtype=torch.float64)
+        noise_c = noise.reshape(n, k, -1).contiguous()
+        cache[key] = (dims, envp, _native.ptr_array(weights), noise_c, outs, _native.ptr_array(outs))
+    dims, envp, wptr, noise_c, outs, optr = cache[key]
+    lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), wptr, _native.ptr(noise_c), optr)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=4)
-    parser.add_argument("--sizes", type=int, nargs="*", default=[1, 4, 16, 64])
-    parser.add_argument("--per-update", type=int, nargs="*", default=[1, 16], help="trials_per_update values")
+    parser.add_argument("--updates", type=int, default=5)
+    parser.add_argument("--sizes", type=int, nargs="*", default=[1, 16])
+    parser.add_argument("--per-update", type=int, default=16, help="trials_per_update K")
+    parser.add_argument("--epochs", type=int, default=None, help="BPTT epochs per update (default: the preset's)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--no-build", action="store_true", help="skip timing the kernels' first build")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"{'N':>4} {'K':>3} {'s/update':>9} {'collect s':>10} {'train s':>9} {'ratio vs first':>15} "
-          f"{'s/learner-trial':>16}")
+    if not _native.available():
+        raise SystemExit("the native kernels are not built (no C compiler?): nothing to compare with a floor.")
+    epochs = args.epochs or PRESETS["default"].epochs
+    if not args.no_build:
+        print(f"native kernels' first build (fresh cache, C compile + load): {build_time():.2f} s")
+    print(f"K = {args.per_update} trials per update, {epochs} epochs; seconds per update (best of "
+          f"{args.updates} averaged; floors: the bare kernels)")
+    print(f"{'N':>4} {'update':>8} {'vs N=1':>7} {'collect':>8} {'floor':>7} {'ratio':>6} {'train':>8} {'floor':>7} "
+          f"{'ratio':>6} {'eval':>7} {'eval/upd':>8}")
     base = None
-    for k in args.per_update:
-        for n in args.sizes:
-            wall, collect, train = time_per_update(n, k, args.trials)
-            base = base or wall
-            print(f"{n:>4} {k:>3} {wall:>9.3f} {collect:>10.3f} {train:>9.3f} {wall / base:>15.2f} "
-                  f"{wall / (n * k):>16.4f}")
+    for n in args.sizes:
+        m = measure(n, args.per_update, epochs, args.updates)
+        base = base or m["wall"]
+        print(f"{n:>4} {m['wall']:>8.4f} {m['wall'] / base:>7.2f} {m['collect']:>8.4f} {m['collect_floor']:>7.4f} "
+              f"{m['collect'] / m['collect_floor']:>6.2f} {m['train']:>8.4f} {m['train_floor']:>7.4f} "
+              f"{m['train'] / m['train_floor']:>6.2f} {m['eval']:>7.4f} {m['eval'] / m['wall']:>8.1%}")
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ import torch
 __all__ = ["library", "available", "ptr", "SOURCE"]
 
 SOURCE = Path(__file__).with_name("kernels.c")
-_FLAGS = ["-O3", "-ffp-contract=off", "-fno-trapping-math", "-march=native", "-mprefer-vector-width=512", "-shared", "-fPIC"]
+_FLAGS = ["-O2", "-ffp-contract=off", "-fno-trapping-math", "-march=native", "-mprefer-vector-width=512", "-shared", "-fPIC"]
 _lib = None
 _tried = False
 

@@ -49,7 +49,7 @@ int ctrnn_native_version(void) { return 6; }
 #define LANES 16
 #define LOOP for (int l = 0; l < LANES; l++)
 
-void train_epochs_lanes_f32(const int64_t *dims, const int64_t *rec, const float *coefs, const float *learner,
+__attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims, const int64_t *rec, const float *coefs, const float *learner,
                             const float *obs, const float *next_obs, const float *u_real, const float *reward,
                             const uint8_t *mask, const float *value0, float **p, float **adam_m, float **adam_v,
                             const double *adam, double *out) {
