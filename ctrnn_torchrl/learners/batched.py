@@ -124,7 +124,7 @@ class BatchedLearners:
         if env_factory is None:
             env_factory = functools.partial(
                 make_swingup_env, full_observation=config.full_observation, max_steps=config.max_steps,
-                integrator=config.integrator,
+                integrator=config.integrator, mapping=config.angle_mapping,
             )
         self._env_factory = env_factory
         batch = (n,) if self.trials_per_update == 1 else (n, self.trials_per_update)
@@ -469,6 +469,7 @@ class BatchedLearners:
         if steps not in self._eval_envs:
             if self._default_env:
                 env = make_swingup_env(self.n, full_observation=self.config.full_observation, max_steps=steps,
+                                       mapping=self.config.angle_mapping,
                                        integrator=self.config.integrator)
             elif steps == self.config.max_steps:
                 env = self._env_factory(self.n)

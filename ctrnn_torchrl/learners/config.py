@@ -23,7 +23,7 @@ _RULES = {
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
     "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "keep_balance": ("bool",),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
-    "reward_power": ("float", 0, False), "full_observation": ("bool",), "max_steps": ("int", 1),
+    "reward_power": ("float", 0, False), "full_observation": ("bool",), "angle_mapping": ("choice", ("linear", "wrapped")), "max_steps": ("int", 1),
     "integrator": ("choice", ("rk4", "euler")),
 }
 
@@ -156,6 +156,7 @@ class LearnerConfig:
     failure_penalty_steps: int = 5
     reward_power: float = 1.0
     full_observation: bool = False
+    angle_mapping: str = "linear"
     max_steps: int = 120
     integrator: str = "rk4"
 
