@@ -282,6 +282,33 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
 
 /* ---------------------------------------------------------------- pendulum (Eq. 14) */
 
+/* sin and cos for double in plain arithmetic (Cody-Waite reduction by pi/2 and fdlibm's kernels on
+ * [-pi/4, pi/4], within 1 ulp for the angles of a trial), so that loops over pendulums vectorise and a
+ * vector lane computes what the scalar code does. */
+static inline void sincos_d(double x, double *s, double *c) {
+    const double fn = floor(x * 6.36619772367581382433e-01 + 0.5);
+    double y = x - fn * 1.57079632673412561417e+00;
+    y = y - fn * 6.07710050650619224932e-11;
+    const double z = y * y;
+    const double rs = 8.33333333332248946124e-03 + z * (-1.98412698298579493134e-04 + z * (2.75573137070700676789e-06
+                      + z * (-2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)));
+    const double sn = y + (z * y) * (-1.66666666666666324348e-01 + z * rs);
+    const double rc = z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 + z * (2.48015872894767294178e-05
+                      + z * (-2.75573143513906633035e-07 + z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))));
+    const double hz = 0.5 * z, w = 1.0 - hz;
+    const double cs = w + (((1.0 - w) - hz) + z * rc);
+    const int64_t q = ((int64_t)fn) & 3;
+    *s = q == 0 ? sn : (q == 1 ? cs : (q == 2 ? -sn : -cs));
+    *c = q == 0 ? cs : (q == 1 ? -sn : (q == 2 ? -cs : sn));
+}
+
+static inline double sin_d(double x) { double s, c; sincos_d(x, &s, &c); return s; }
+static inline double cos_d(double x) { double s, c; sincos_d(x, &s, &c); return c; }
+
+void sincos_array(int64_t n, const double *x, double *s, double *c) {
+    for (int64_t i = 0; i < n; i++) sincos_d(x[i], s + i, c + i);
+}
+
 /* n classical RK4 (integrator 0) or explicit Euler (1) steps of size h of
  * theta'' = a sin(theta) + b theta' + drive; the same operations, in the same order,
  * as ctrnn_torchrl/envs/pendulum.py. */
@@ -291,19 +318,19 @@ static inline void advance_one(double *theta_p, double *omega_p, double drive, d
     if (integrator == 0) {
         double hh = 0.5 * h, h6 = h / 6.0;
         for (int64_t i = 0; i < n; i++) {
-            double k1 = a * sin(theta) + b * omega + drive;
+            double k1 = a * sin_d(theta) + b * omega + drive;
             double omega2 = omega + hh * k1;
-            double k2 = a * sin(theta + hh * omega) + b * omega2 + drive;
+            double k2 = a * sin_d(theta + hh * omega) + b * omega2 + drive;
             double omega3 = omega + hh * k2;
-            double k3 = a * sin(theta + hh * omega2) + b * omega3 + drive;
+            double k3 = a * sin_d(theta + hh * omega2) + b * omega3 + drive;
             double omega4 = omega + h * k3;
-            double k4 = a * sin(theta + h * omega3) + b * omega4 + drive;
+            double k4 = a * sin_d(theta + h * omega3) + b * omega4 + drive;
             theta = theta + h6 * (omega + 2.0 * (omega2 + omega3) + omega4);
             omega = omega + h6 * (k1 + 2.0 * (k2 + k3) + k4);
         }
     } else {
         for (int64_t i = 0; i < n; i++) {
-            double acc = a * sin(theta) + b * omega + drive;
+            double acc = a * sin_d(theta) + b * omega + drive;
             theta = theta + h * omega;
             omega = omega + h * acc;
         }
@@ -342,22 +369,26 @@ static inline void observe(float *obs, double theta, double omega, int64_t mappi
 
 /* dims: E, B, T, I, H, S, R, value_idx, action_idx, noise_len, max_steps, substeps, integrator, mapping, full_obs
  * envp: a, b, h, inertia, max_torque, velocity_scale, action_low, action_high, over_rotation
- * params: w_in [E,I,H], w_rec [E,R,H], b_h [E,H], w_out [E,H,S], b_out [E,S], decay, gain, offset [E,S]
+ * params: w_in [E,I,H], w_rec [E,R,H], b_h [E,H], w_out [E,H,S], b_out [E,S], decay, gain, offset [E,S],
+ *   then the state-dependent exploration weights [E,B,H] (the action gets sum_j w_j (h_j - 0.5)) or NULL
  * noise [E,B,noise_len] (action units). outs, all [E,B,T,...]:
  *  0 obs [I] f32, 1 theta f32, 2 theta_dot f32, 3 state [S] f32, 4 is_init u8, 5 step_count i64,
  *  6 episode_reward f32, 7 act [S] f32, 8 next state [S] f32, 9 action f32, 10 next obs [I] f32,
  *  11 next theta f32, 12 next theta_dot f32, 13 reward f32, 14 next episode_reward f32,
- *  15 next step_count i64, 16 terminated u8, 17 truncated u8 */
-void rollout(const int64_t *dims, const int64_t *rec, const double *envp, const float **params,
-             const float *noise, void **outs) {
+ *  15 next step_count i64, 16 terminated u8, 17 truncated u8
+ * The B pendulums of a learner run RL at a time side by side (lanes; the network's weights shared), each
+ * lane computing what one pendulum alone would. */
+#define RL 8
+#define RLOOP for (int l = 0; l < RL; l++)
+__attribute__((optimize("O3"))) void rollout(const int64_t *dims, const int64_t *rec, const double *envp,
+                                             const float **params, const float *noise, void **outs) {
     const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
-    const int64_t vi = dims[7], ai = dims[8], NL = dims[9], max_steps = dims[10], nsub = dims[11];
-    const int64_t integrator = dims[12], mapping = dims[13], full = dims[14];
+    const int64_t ai = dims[8], NL = dims[9], max_steps = dims[10], nsub = dims[11];
+    const int64_t integrator = dims[12], mapping = dims[13]; /* dims[14]: full_obs (I == 2) */
     const double a = envp[0], bcoef = envp[1], h = envp[2], inertia = envp[3], max_torque = envp[4];
     const float vscale = (float)envp[5], low = (float)envp[6], high = (float)envp[7];
     const double limit = envp[8];
     const float span = high - low;
-    (void)vi;
     float *o_obs = outs[0], *o_th = outs[1], *o_thd = outs[2], *o_state = outs[3];
     uint8_t *o_init = outs[4];
     int64_t *o_step = outs[5];
@@ -365,71 +396,130 @@ void rollout(const int64_t *dims, const int64_t *rec, const double *envp, const 
     float *o_nth = outs[11], *o_nthd = outs[12], *o_rew = outs[13], *o_ner = outs[14];
     int64_t *o_nstep = outs[15];
     uint8_t *o_term = outs[16], *o_trunc = outs[17];
-    float *u = malloc(sizeof(float) * (S + R + H + S + 4));
-    float *r = u + S, *hid = r + R, *y = hid + H, obs[4];
+    const float *sde = params[8]; /* [E, B, H] or NULL */
+    typedef float fl[RL];
+    fl *u = malloc(sizeof(fl) * S), *r = malloc(sizeof(fl) * (R > 0 ? R : 1)), *hid = malloc(sizeof(fl) * H);
+    fl *d = malloc(sizeof(fl) * H), *z = malloc(sizeof(fl) * S), *y = malloc(sizeof(fl) * S);
+    fl *obs = malloc(sizeof(fl) * 2), *act = malloc(sizeof(fl) * S);
     for (int64_t e = 0; e < E; e++) {
         const float *w_in = params[0] + e * I * H, *w_rec = params[1] + e * R * H, *b_h = params[2] + e * H;
         const float *w_out = params[3] + e * H * S, *b_out = params[4] + e * S;
         const float *decay = params[5] + e * S, *gain = params[6] + e * S, *offset = params[7] + e * S;
-        for (int64_t b = 0; b < B; b++) {
-            const int64_t tb = e * B + b;
-            const float *nz = noise + tb * NL;
-            double theta = 0.0, omega = 0.0;
-            int64_t step = 0, init = 1;
-            float ep_reward = 0.0f;
-            memset(u, 0, sizeof(float) * S);
-            observe(obs, theta, omega, mapping, full, vscale);
+        for (int64_t b0 = 0; b0 < B; b0 += RL) {
+            int live[RL];
+            int64_t tb[RL], step[RL];
+            double theta[RL], omega[RL];
+            float ep_reward[RL], action[RL], reward[RL];
+            int init[RL], term[RL], trunc[RL];
+            RLOOP {
+                live[l] = b0 + l < B;
+                tb[l] = e * B + (live[l] ? b0 + l : b0);
+                theta[l] = omega[l] = 0.0;
+                step[l] = 0;
+                init[l] = 1;
+                ep_reward[l] = 0.0f;
+            }
+            for (int64_t k = 0; k < S; k++) RLOOP u[k][l] = 0.0f;
+            RLOOP {
+                obs[0][l] = observe_angle((float)theta[l], mapping);
+                float v = 0.5f + (float)omega[l] * vscale;
+                obs[1][l] = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
+            }
             for (int64_t t = 0; t < T; t++) {
-                const int64_t i = tb * T + t;
-                for (int64_t k = 0; k < I; k++) o_obs[i * I + k] = obs[k];
-                o_th[i] = (float)theta;
-                o_thd[i] = (float)omega;
-                if (init) memset(u, 0, sizeof(float) * S);
-                for (int64_t k = 0; k < S; k++) o_state[i * S + k] = u[k];
-                o_init[i] = (uint8_t)init;
-                o_step[i] = step;
-                o_er[i] = ep_reward;
-                step_f32(I, H, S, R, rec, obs, u, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, r, hid, y);
-                for (int64_t k = 0; k < S; k++) {
-                    o_nstate[i * S + k] = u[k];
-                    o_act[i * S + k] = sig_f32(u[k]);
+                for (int64_t k = 0; k < S; k++) RLOOP u[k][l] = init[l] ? 0.0f : u[k][l];
+                for (int l = 0; l < RL; l++) {
+                    if (!live[l]) continue;
+                    const int64_t i = tb[l] * T + t;
+                    for (int64_t k = 0; k < I; k++) o_obs[i * I + k] = obs[k][l];
+                    o_th[i] = (float)theta[l];
+                    o_thd[i] = (float)omega[l];
+                    for (int64_t k = 0; k < S; k++) o_state[i * S + k] = u[k][l];
+                    o_init[i] = (uint8_t)init[l];
+                    o_step[i] = step[l];
+                    o_er[i] = ep_reward[l];
                 }
-                float act = low + span * o_act[i * S + ai];
-                act = act + nz[step < NL ? step : NL - 1];
-                act = act < low ? low : (act > high ? high : act);
-                o_action[i] = act;
-                double torque = (double)act;
-                torque = torque > -max_torque ? torque : -max_torque;
-                torque = torque < max_torque ? torque : max_torque;
-                advance_one(&theta, &omega, torque / inertia, a, bcoef, h, nsub, integrator);
-                const int term = fabs(theta) > limit;
-                double c = (1.0 - cos(theta)) / 2.0;
-                const float reward = term ? -1.0f : (float)(c * c);
-                step += 1;
-                ep_reward = ep_reward + reward;
-                const int trunc = step >= max_steps;
-                observe(obs, theta, omega, mapping, full, vscale);
-                for (int64_t k = 0; k < I; k++) o_nobs[i * I + k] = obs[k];
-                o_nth[i] = (float)theta;
-                o_nthd[i] = (float)omega;
-                o_rew[i] = reward;
-                o_ner[i] = ep_reward;
-                o_nstep[i] = step;
-                o_term[i] = (uint8_t)term;
-                o_trunc[i] = (uint8_t)trunc;
-                init = 0;
-                if (term || trunc) { /* the rollout resets this pendulum and goes on */
-                    theta = omega = 0.0;
-                    step = 0;
-                    ep_reward = 0.0f;
-                    init = 1;
-                    observe(obs, theta, omega, mapping, full, vscale);
+                /* the network's step (step_f32's arithmetic, per lane) */
+                for (int64_t q = 0; q < R; q++) RLOOP r[q][l] = sig_f32(u[rec[q]][l]);
+                for (int64_t j = 0; j < H; j++) RLOOP d[j][l] = b_h[j];
+                for (int64_t c = 0; c < I; c++)
+                    for (int64_t j = 0; j < H; j++) RLOOP d[j][l] = d[j][l] + obs[c][l] * w_in[c * H + j];
+                for (int64_t q = 0; q < R; q++)
+                    for (int64_t j = 0; j < H; j++) RLOOP d[j][l] = d[j][l] + r[q][l] * w_rec[q * H + j];
+                for (int64_t j = 0; j < H; j++) RLOOP hid[j][l] = sig_f32(d[j][l]);
+                for (int64_t k = 0; k < S; k++) RLOOP z[k][l] = b_out[k];
+                for (int64_t j = 0; j < H; j++)
+                    for (int64_t k = 0; k < S; k++) RLOOP z[k][l] = z[k][l] + hid[j][l] * w_out[j * S + k];
+                for (int64_t k = 0; k < S; k++) RLOOP y[k][l] = sig_f32(z[k][l]);
+                for (int64_t k = 0; k < S; k++) RLOOP u[k][l] = (offset[k] + decay[k] * u[k][l]) + gain[k] * y[k][l];
+                for (int64_t k = 0; k < S; k++) RLOOP act[k][l] = sig_f32(u[k][l]);
+                /* the head, the exploration noise, the pendulum (Eq. 14), the reward (Sec. 3) */
+                RLOOP {
+                    float av = low + span * act[ai][l];
+                    const int64_t st = step[l] < NL ? step[l] : NL - 1;
+                    av = av + noise[tb[l] * NL + st];
+                    action[l] = av;
+                }
+                if (sde) {
+                    for (int l = 0; l < RL; l++) {
+                        const float *wz = sde + tb[l] * H;
+                        float eps = 0.0f;
+                        for (int64_t j = 0; j < H; j++) eps = eps + wz[j] * (hid[j][l] - 0.5f);
+                        action[l] = action[l] + eps;
+                    }
+                }
+                RLOOP {
+                    float av = action[l];
+                    av = av < low ? low : (av > high ? high : av);
+                    action[l] = av;
+                    double torque = (double)av;
+                    torque = torque > -max_torque ? torque : -max_torque;
+                    torque = torque < max_torque ? torque : max_torque;
+                    advance_one(&theta[l], &omega[l], torque / inertia, a, bcoef, h, nsub, integrator);
+                    term[l] = fabs(theta[l]) > limit;
+                    const double c = (1.0 - cos_d(theta[l])) / 2.0;
+                    reward[l] = term[l] ? -1.0f : (float)(c * c);
+                    step[l] += 1;
+                    ep_reward[l] = ep_reward[l] + reward[l];
+                    trunc[l] = step[l] >= max_steps;
+                    obs[0][l] = observe_angle((float)theta[l], mapping);
+                    float v = 0.5f + (float)omega[l] * vscale;
+                    obs[1][l] = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
+                }
+                for (int l = 0; l < RL; l++) {
+                    if (!live[l]) continue;
+                    const int64_t i = tb[l] * T + t;
+                    for (int64_t k = 0; k < S; k++) {
+                        o_nstate[i * S + k] = u[k][l];
+                        o_act[i * S + k] = act[k][l];
+                    }
+                    o_action[i] = action[l];
+                    for (int64_t k = 0; k < I; k++) o_nobs[i * I + k] = obs[k][l];
+                    o_nth[i] = (float)theta[l];
+                    o_nthd[i] = (float)omega[l];
+                    o_rew[i] = reward[l];
+                    o_ner[i] = ep_reward[l];
+                    o_nstep[i] = step[l];
+                    o_term[i] = (uint8_t)term[l];
+                    o_trunc[i] = (uint8_t)trunc[l];
+                }
+                RLOOP {
+                    init[l] = 0;
+                    if (term[l] || trunc[l]) { /* the rollout resets this pendulum and goes on */
+                        theta[l] = omega[l] = 0.0;
+                        step[l] = 0;
+                        ep_reward[l] = 0.0f;
+                        init[l] = 1;
+                        obs[0][l] = observe_angle(0.0f, mapping);
+                        float v = 0.5f;
+                        obs[1][l] = v;
+                    }
                 }
             }
         }
     }
-    free(u);
+    free(u); free(r); free(hid); free(d); free(z); free(y); free(obs); free(act);
 }
+#undef RLOOP
 
 #else /* ------------------------------------------------ the scan, for REAL = float, double */
 

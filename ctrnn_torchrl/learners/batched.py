@@ -203,6 +203,8 @@ class BatchedLearners:
             [float("nan") if c.sigma_after_hold is None else c.sigma_after_hold for c in self.configs]
         )
         self.held = torch.zeros(n, dtype=torch.bool)  # which learners have had a noisy hold
+        self.sde_start = per("sde_noise")
+        self.sde_end = torch.tensor([c.sde_noise if c.sde_noise_end is None else c.sde_noise_end for c in self.configs])
         self.param_start = per("param_noise")
         self.param_end = torch.tensor(
             [c.param_noise if c.param_noise_end is None else c.param_noise_end for c in self.configs]
@@ -235,8 +237,17 @@ class BatchedLearners:
             if not self.native:
                 raise RuntimeError("param_noise needs the native rollout (the swing-up env and a C compiler).")
             weights = self._perturbed_weights(param_sigma)
+        sde = None
+        sde_sigma = self.sde_sigma(self.trial)
+        if bool((sde_sigma > 0).any()):
+            if not self.native:
+                raise RuntimeError("sde_noise needs the native rollout (the swing-up env and a C compiler).")
+            h = self.module.cell.hidden_size
+            k = self.trials_per_update
+            w = torch.stack([torch.randn(k, h, generator=g) for g in self.generators])  # after the action noise
+            sde = w * (sde_sigma * (high - low) * 2.0 / h**0.5).view(-1, 1, 1)
         rollout = self._rollout(self.env, self._kernel_env, self.config.max_steps, self.policy, self.noise.noise,
-                                weights=weights)
+                                weights=weights, sde=sde)
         return self._trials(rollout)
 
     def param_sigma(self, trial: int) -> torch.Tensor:
@@ -268,7 +279,14 @@ class BatchedLearners:
             out.append(w.reshape(self.n * k, *w.shape[2:]).contiguous())
         return out
 
-    def _rollout(self, env, spec, steps, policy, noise, weights=None) -> TensorDictBase:
+    def sde_sigma(self, trial: int) -> torch.Tensor:
+        """Each learner's state-dependent exploration scale (``sde_noise``) at ``trial``, on the sigma schedule."""
+        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
+        sde = self.sde_start + frac * (self.sde_end - self.sde_start)
+        return torch.where(self.held & ~torch.isnan(self.sigma_after_hold), sde * 0.0 + torch.minimum(
+            sde, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), sde)
+
+    def _rollout(self, env, spec, steps, policy, noise, weights=None, sde=None) -> TensorDictBase:
         """``env.rollout(steps, policy)`` with every learner's network, or the same in one native call."""
         with self.params.to_module(self.module.cell):
             if spec is not None:
@@ -279,7 +297,7 @@ class BatchedLearners:
                     "context": module.out_keys[1] if len(module.out_keys) == 3 else None,
                     "prediction": "predicted_observation", "value": "state_value", "action": head.action_key,
                 }
-                return native_rollout(spec, module.cell, steps, noise, weights, action_low=low, action_high=high,
+                return native_rollout(spec, module.cell, steps, noise, weights, sde, action_low=low, action_high=high,
                                       keys=keys, **self._indices)
             return env.rollout(steps, policy, break_when_any_done=False)
 

@@ -17,7 +17,8 @@ _RULES = {
     "gate_lambda": ("float", 0, True, 1), "gate_normalize": ("bool",), "recompute_targets": ("bool",),
     "prediction_coeff": ("float", 0, True), "value_coeff": ("float", 0, True), "action_coeff": ("float", 0, True),
     "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True), "sigma_decay_trials": ("int", 1), "sigma_after_hold": ("opt", ("float", 0, True)),
-    "noise_correlation": ("float", 0, False), "param_noise": ("float", 0, True),
+    "noise_correlation": ("float", 0, False), "sde_noise": ("float", 0, True),
+    "sde_noise_end": ("opt", ("float", 0, True)), "param_noise": ("float", 0, True),
     "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
     "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
@@ -138,6 +139,8 @@ class LearnerConfig:
     sigma_decay_trials: int = 800
     sigma_after_hold: float | None = None
     noise_correlation: float = 5.0
+    sde_noise: float = 0.0
+    sde_noise_end: float | None = None
     param_noise: float = 0.0
     param_noise_end: float | None = None
     param_noise_scope: str = "action"
@@ -194,7 +197,7 @@ class LearnerConfig:
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
 PER_LEARNER = (
     "phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
-    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda", "sigma_after_hold",
+    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda", "sigma_after_hold", "sde_noise", "sde_noise_end",
 )
 
 _PRESETS: dict[str, LearnerConfig] = {

@@ -82,6 +82,7 @@ def native_rollout(
     steps: int,
     noise: torch.Tensor,
     weights: list[torch.Tensor] | None = None,
+    sde: torch.Tensor | None = None,
     *,
     value_index: int,
     action_index: int,
@@ -101,6 +102,9 @@ def native_rollout(
         weights: the networks' parameters (:func:`cell_weights`), ``E`` of them
             for a batch of ``E x B`` pendulums (default: the cell's own); e.g.
             one perturbed network per pendulum.
+        sde: state-dependent exploration, ``batch + (H,)`` weights per pendulum:
+            its action gets ``sum_j sde_j (h_j - 0.5)`` on top of ``noise``
+            (``h``: the hidden units, Eq. 6).
 
     Keyword Args:
         value_index, action_index, prediction_index: the output units the head reads.
@@ -144,7 +148,9 @@ def native_rollout(
         torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
         torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8),
     ]
-    lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array(params),
+    if sde is not None:
+        sde = sde.to(torch.float32).reshape(n, k, cell.hidden_size).contiguous()
+    lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array([*params, sde]),
                 _native.ptr(noise), _native.ptr_array(outs))
     (obs, theta, theta_dot, state, is_init, step, ep_reward, act, next_state, action, next_obs, next_theta,
      next_theta_dot, reward, next_ep_reward, next_step, terminated, truncated) = outs
