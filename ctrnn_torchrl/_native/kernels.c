@@ -51,8 +51,8 @@ int ctrnn_native_version(void) { return 6; }
 
 __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims, const int64_t *rec, const float *coefs, const float *learner,
                             const float *obs, const float *next_obs, const float *u_real, const float *reward,
-                            const uint8_t *mask, const float *value0, float **p, float **adam_m, float **adam_v,
-                            const double *adam, double *out) {
+                            const uint8_t *mask, const float *value0, const float *gate_in, float **p,
+                            float **adam_m, float **adam_v, const double *adam, double *out) {
     const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
     const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
     const int64_t normalize = dims[12];
@@ -69,6 +69,7 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
     lane_t *ob = malloc(sizeof(lane_t) * MT * I), *nob = malloc(sizeof(lane_t) * MT * (P > 0 ? P : 1));
     lane_t *ur = malloc(sizeof(lane_t) * MT), *rw = malloc(sizeof(lane_t) * MT), *mk = malloc(sizeof(lane_t) * MT);
     lane_t *v0 = value0 ? malloc(sizeof(lane_t) * MT) : NULL;
+    lane_t *gi = gate_in ? malloc(sizeof(lane_t) * MT) : NULL;
     lane_t *sr = malloc(sizeof(lane_t) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(lane_t) * MT * H);
     lane_t *sy = malloc(sizeof(lane_t) * MT * S), *sprev = malloc(sizeof(lane_t) * MT * S);
     lane_t *act = malloc(sizeof(lane_t) * MT * S), *g_act = malloc(sizeof(lane_t) * MT * S);
@@ -111,6 +112,7 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
                 ur[i][l] = u_real[e * MT + i];
                 rw[i][l] = reward[e * MT + i];
                 if (v0) v0[i][l] = value0[e * MT + i];
+                if (gi) gi[i][l] = gate_in[e * MT + i];
             }
             inv[l] = (float)(1.0 / (count[l] > 1.0 ? count[l] : 1.0));
         }
@@ -182,7 +184,8 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
                     const float v = act[i * S + vi][l];
                     const float stored = v0 ? v0[i][l] : v;
                     const float dv = v - (stored + td[i][l]);
-                    const float gate = 1.0f / (1.0f + exp_f32(-(phi[l] * adv[i][l])));
+                    const float gx = gi && isfinite(gi[i][l]) ? gi[i][l] : phi[l] * adv[i][l];
+                    const float gate = 1.0f / (1.0f + exp_f32(-gx));
                     const float du = act[i * S + ai][l] - ur[i][l];
                     l_val[l] += 0.5 * (double)dv * (double)dv;
                     l_act[l] += 0.5 * (double)gate * (double)du * (double)du;
@@ -273,7 +276,7 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
             }
         }
     }
-    free(w); free(am); free(av); free(coef); free(ob); free(nob); free(ur); free(rw); free(mk); free(v0);
+    free(w); free(am); free(av); free(coef); free(ob); free(nob); free(ur); free(rw); free(mk); free(v0); free(gi);
     free(sr); free(sh); free(sy); free(sprev); free(act); free(g_act); free(td); free(adv);
     free(u); free(d); free(z); free(gu); free(gy); free(gh); free(gr); free(acc);
 }
@@ -735,15 +738,16 @@ void FN(discounted_reverse_cumsum)(int64_t rows, int64_t T, const REAL *x, const
  *       gate_normalize, recompute
  * coefs: prediction_coeff, value_coeff, action_coeff, dt
  * learner [E, 3]: phi, tau_value, gate_lambda
- * data: obs [E,M,T,I], next_obs [E,M,T,P], u_real [E,M,T], reward [E,M,T], mask [E,M,T] u8, value0 [E,M,T] or NULL
+ * data: obs [E,M,T,I], next_obs [E,M,T,P], u_real [E,M,T], reward [E,M,T], mask [E,M,T] u8, value0 [E,M,T] or NULL,
+ *   gate_in [E,M,T] or NULL (where finite, the gate is sigma(gate_in) instead of sigma(phi A))
  * p: w_in, w_rec, b_h, w_out, b_out (updated in place), decay, gain, offset
  * adam_m, adam_v: the five weights' Adam moments (updated in place); adam: lr, beta1, beta2, eps, step0
  * out [E, 6]: the last epoch's loss_prediction, loss_value, loss_action (each before its coefficient),
  *   sum of r_hat over valid steps, valid steps, max V over valid steps. */
 void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs, const REAL *learner,
                       const REAL *obs, const REAL *next_obs, const REAL *u_real, const REAL *reward,
-                      const uint8_t *mask, const REAL *value0, REAL **p, REAL **adam_m, REAL **adam_v,
-                      const double *adam, double *out) {
+                      const uint8_t *mask, const REAL *value0, const REAL *gate_in, REAL **p, REAL **adam_m,
+                      REAL **adam_v, const double *adam, double *out) {
     const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
     const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
     const int64_t normalize = dims[12]; /* dims[13]: recompute (value0 == NULL) */
@@ -819,7 +823,8 @@ void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs
                 const REAL v = act[i * S + vi];
                 const REAL stored = v0 ? v0[i] : v;
                 const REAL dv = v - (stored + td[i]);
-                const REAL gate = (REAL)1 / ((REAL)1 + FN(exp)(-(phi * adv[i])));
+                const REAL gx = gate_in && isfinite(gate_in[e * MT + i]) ? gate_in[e * MT + i] : phi * adv[i];
+                const REAL gate = (REAL)1 / ((REAL)1 + FN(exp)(-gx));
                 const REAL du = act[i * S + ai] - ur[i];
                 l_val += 0.5 * (double)dv * (double)dv;
                 l_act += 0.5 * (double)gate * (double)du * (double)du;

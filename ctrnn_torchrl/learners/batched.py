@@ -19,6 +19,7 @@ from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
+from ..modules.fused import discounted_reverse_cumsum
 from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
 from .rollout import cell_weights, native_rollout, swingup_kernel_env
@@ -203,6 +204,7 @@ class BatchedLearners:
             [float("nan") if c.sigma_after_hold is None else c.sigma_after_hold for c in self.configs]
         )
         self.held = torch.zeros(n, dtype=torch.bool)  # which learners have had a noisy hold
+        self.sigma_spread = per("sigma_spread")
         self.sde_start = per("sde_noise")
         self.sde_end = torch.tensor([c.sde_noise if c.sde_noise_end is None else c.sde_noise_end for c in self.configs])
         self.param_start = per("param_noise")
@@ -230,7 +232,13 @@ class BatchedLearners:
         Returns the trials ``[N, T]`` (``[N, K, T]``) with a ``"mask"`` key.
         """
         low, high = self.action_range
-        self.noise.resample(torch.as_tensor(sigma) * (high - low), self.generators)  # output -> action units
+        sigma = torch.as_tensor(sigma, dtype=torch.float32)
+        if self.trials_per_update > 1 and bool((self.sigma_spread != 1).any()):
+            # sigma_spread: the K trials of an update explore at geometrically spaced stds around sigma
+            k = self.trials_per_update
+            steps = torch.linspace(-0.5, 0.5, k)
+            sigma = sigma.reshape(-1, 1).expand(self.n, k) * self.sigma_spread.view(-1, 1) ** steps.view(1, -1)
+        self.noise.resample(sigma * (high - low), self.generators)  # output -> action units
         weights = None
         param_sigma = self.param_sigma(self.trial)
         if bool((param_sigma > 0).any()):
@@ -328,7 +336,12 @@ class BatchedLearners:
             else:
                 chosen = buf.recent(cfg.train_trials)
             chosen = chosen.select(*LOSS_KEYS)
-            parts.append(chosen if latest is None else torch.cat([chosen, self._own(latest, k).select(*LOSS_KEYS)], 0))
+            if latest is not None:
+                own = self._own(latest, k).select(*LOSS_KEYS, "gate_input", strict=False)
+                if "gate_input" in own.keys():
+                    chosen.set("gate_input", torch.full(chosen.shape, float("nan")))
+                chosen = torch.cat([chosen, own], 0)
+            parts.append(chosen)
         width = max(p.shape[0] for p in parts)
         padded = []
         for p in parts:
@@ -395,7 +408,13 @@ class BatchedLearners:
             buf.extend(self._own(rollout, k))
             stored[k] = buf.last_stored.reshape(stored[k].shape)
         t1 = time.perf_counter()
-        losses = self.train(rollout if self.config.train_latest else None)
+        latest = None
+        if self.config.train_latest:
+            latest = rollout
+            if self.config.latest_gate == "population":
+                latest = rollout.clone(False)
+                latest.set("gate_input", self._population_gate(rollout))
+        losses = self.train(latest)
         for _ in range(self.trials_per_update):  # the schedules count trials
             self.scheduler.step()
         t2 = time.perf_counter()
@@ -417,6 +436,28 @@ class BatchedLearners:
                 evaluation, balanced = self._keep_balance(evaluation, balanced)
             out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
         return out
+
+    def _population_gate(self, rollout: TensorDictBase) -> torch.Tensor:
+        """``latest_gate="population"``: each step's gate input from the trials of the same update.
+
+        For the K trials ``[N, K, T]`` of one network, the return still to come
+        ``G[k, t]`` (discount ``1 - dt/tau_V``, the trained reward) is compared
+        with the other trials' at the same step: ``z = (G - mean_k G) / std_k G``
+        and the gate of Eq. 13 becomes ``sigma(population_phi z)`` on these
+        trials (a Monte Carlo advantage against the policy's own average, as in
+        PI2-style path-integral updates) instead of ``sigma(phi r_hat)``.
+        """
+        if self.trials_per_update < 2:
+            raise ValueError("latest_gate='population' compares the trials of an update: it needs trials_per_update > 1.")
+        mask = rollout.get("mask").to(torch.float32)
+        reward = rollout.get(("next", TRAIN_REWARD)).squeeze(-1) * mask
+        discount = (1.0 - 1.0 / self.loss.tau_value.reshape(-1)).view(-1, 1).expand(reward.shape[:-1])
+        ret = discounted_reverse_cumsum(reward, discount) * mask  # [N, K, T]
+        mean = ret.mean(1, keepdim=True)
+        std = ret.std(1, keepdim=True).clamp_min(1e-6)
+        z = (ret - mean) / std
+        phi = torch.tensor([c.population_phi for c in self.configs], dtype=z.dtype).view(-1, 1, 1)
+        return torch.where(mask > 0, phi * z, torch.full_like(z, float("nan")))
 
     @staticmethod
     def balanced(trials: TensorDictBase) -> torch.Tensor:

@@ -17,12 +17,14 @@ _RULES = {
     "gate_lambda": ("float", 0, True, 1), "gate_normalize": ("bool",), "recompute_targets": ("bool",),
     "prediction_coeff": ("float", 0, True), "value_coeff": ("float", 0, True), "action_coeff": ("float", 0, True),
     "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True), "sigma_decay_trials": ("int", 1), "sigma_after_hold": ("opt", ("float", 0, True)),
+    "sigma_spread": ("float", 1, True),
     "noise_correlation": ("float", 0, False), "sde_noise": ("float", 0, True),
     "sde_noise_end": ("opt", ("float", 0, True)), "param_noise": ("float", 0, True),
     "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
     "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
-    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "keep_balance": ("bool",),
+    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "latest_gate": ("choice", ("td", "population")),
+    "population_phi": ("float", 0, False), "keep_balance": ("bool",),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
     "reward_power": ("float", 0, False), "full_observation": ("bool",), "angle_mapping": ("choice", ("linear", "wrapped")), "max_steps": ("int", 1),
     "integrator": ("choice", ("rk4", "euler")),
@@ -138,6 +140,7 @@ class LearnerConfig:
     sigma_end: float = 0.05
     sigma_decay_trials: int = 800
     sigma_after_hold: float | None = None
+    sigma_spread: float = 1.0
     noise_correlation: float = 5.0
     sde_noise: float = 0.0
     sde_noise_end: float | None = None
@@ -153,6 +156,8 @@ class LearnerConfig:
     train_trials: int = 10
     train_on: str = "best"
     train_latest: bool = False
+    latest_gate: str = "td"
+    population_phi: float = 3.0
     keep_balance: bool = False
     trials_per_update: int = 1
     capacity: int = 2000
@@ -174,6 +179,10 @@ class LearnerConfig:
             raise ValueError(
                 f"tau_feedback goes with a one-value tau, got tau_feedback={self.tau_feedback}, tau={list(self.tau)}."
             )
+        if self.latest_gate == "population" and not (self.train_latest and self.trials_per_update > 1):
+            raise ValueError("latest_gate='population' grades the trials just collected against each other: it needs "
+                             f"train_latest=True and trials_per_update > 1, got {self.train_latest}, "
+                             f"{self.trials_per_update}.")
         if self.lr_end is not None and not self.lr_end <= self.lr:
             raise ValueError(f"lr_end must lie in (0, lr={self.lr}], got {self.lr_end}.")
         if isinstance(self.tau, tuple) and self.learn_tau and min(self.tau) <= 1.0:
@@ -197,7 +206,8 @@ class LearnerConfig:
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
 PER_LEARNER = (
     "phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
-    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda", "sigma_after_hold", "sde_noise", "sde_noise_end",
+    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda", "sigma_after_hold", "sde_noise", "sde_noise_end", "sigma_spread",
+    "population_phi",
 )
 
 _PRESETS: dict[str, LearnerConfig] = {

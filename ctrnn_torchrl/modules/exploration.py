@@ -76,7 +76,8 @@ class TrialOUNoise(TensorDictModuleBase):
     def resample(self, sigma: torch.Tensor | float, generators: Sequence[torch.Generator]) -> None:
         """Draws the next trial's noise: stationary OU with std ``sigma`` in action units.
 
-        ``sigma`` is a number or one value per entry of the first batch dim;
+        ``sigma`` is a number, one value per entry of the first batch dim, or
+        one per trial (of shape ``batch_size``);
         ``generators`` holds one generator per entry of the first batch dim.
         """
         lead, rest = (self.batch_size[0], self.batch_size[1:]) if self.batch_size else (1, ())
@@ -99,7 +100,9 @@ class TrialOUNoise(TensorDictModuleBase):
             for t in range(1, steps):  # x[t] = a x[t-1] + sqrt(1 - a^2) eps[t], unit stationary variance
                 x[..., t] = a * x[..., t - 1] + scale * eps[..., t]
         sigma = torch.as_tensor(sigma, dtype=x.dtype)
-        if sigma.dim():
+        if sigma.dim() == len(self.batch_size) and sigma.dim() > 1:  # one std per trial, batch_size
+            sigma = sigma.reshape(*self.batch_size, 1)
+        elif sigma.dim():
             sigma = sigma.reshape(*self.batch_size[:1], *[1] * len(rest), 1)
         self.noise.copy_(x * sigma)
 

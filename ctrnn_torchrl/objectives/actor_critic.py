@@ -128,6 +128,10 @@ class CTRNNActorCriticLoss(LossModule):
             mask: validity of each step. Defaults to ``"mask"``.
             value: the value stored at collection (used with
                 ``recompute_targets=False``). Defaults to ``"state_value"``.
+            gate_input: optional, ``[..., T]``: where present and finite, the
+                gate of Eq. 13 is ``sigma(gate_input)`` instead of
+                ``sigma(phi r_hat)`` (e.g. an advantage measured against the
+                other trials of the same policy). Defaults to ``"gate_input"``.
         """
 
         observation: NestedKey = "observation"
@@ -135,6 +139,7 @@ class CTRNNActorCriticLoss(LossModule):
         reward: NestedKey = "reward"
         mask: NestedKey = "mask"
         value: NestedKey = "state_value"
+        gate_input: NestedKey = "gate_input"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -237,7 +242,12 @@ class CTRNNActorCriticLoss(LossModule):
             advantage = discounted_reverse_cumsum(td_error, discount) * maskf
         if self.gate_normalize:
             advantage = _standardise(advantage, maskf, self.n_ens)
-        gate = stable_sigmoid(self.phi * advantage)  # Eq. 13 (no gradient: the TD error is a target)
+        gate_input = self.phi * advantage
+        given = tensordict.get(keys.gate_input, None)
+        if given is not None:  # a trial's own gate input where it has one (finite), Eq. 13's elsewhere
+            given = given.reshape(gate_input.shape).to(gate_input.dtype)
+            gate_input = torch.where(torch.isfinite(given), given, gate_input)
+        gate = stable_sigmoid(gate_input)  # Eq. 13 (no gradient: the TD error is a target)
         loss_value = mean(0.5 * (value - value_target) ** 2)
         loss_action = mean(0.5 * gate * (out[..., self.action_index] - u_real) ** 2)
         if self.prediction_index is None:

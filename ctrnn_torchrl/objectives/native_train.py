@@ -73,6 +73,9 @@ def native_train_epochs(
     u_real = ((action - loss.action_low) / (loss.action_high - loss.action_low)).to(dtype).contiguous()
     reward = batch.get(("next", keys.reward)).squeeze(-1).to(dtype).contiguous()
     value0 = None if loss.recompute_targets else batch.get(keys.value).squeeze(-1).to(dtype).contiguous()
+    gate_in = batch.get(keys.gate_input, None)
+    if gate_in is not None:
+        gate_in = gate_in.reshape(batch.batch_size).to(dtype).contiguous()
     n, m, t = mask.shape
 
     def per(value):
@@ -93,7 +96,7 @@ def native_train_epochs(
         kernel = lib.train_epochs_lanes_f32 if suffix == "f32" and n > 1 and lanes else getattr(lib, f"train_epochs_{suffix}")
         kernel(
             _native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(coefs), _native.ptr(learner), _native.ptr(obs),
-            _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0),
+            _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0), _native.ptr(gate_in),
             _native.ptr_array([p.data for p in params] + coef),
             _native.ptr_array([state[p]["exp_avg"] for p in params]),
             _native.ptr_array([state[p]["exp_avg_sq"] for p in params]), _native.ptr(adam), _native.ptr(out),
