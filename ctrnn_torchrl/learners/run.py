@@ -17,10 +17,12 @@ in them once, whatever moment the previous process was killed at.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import os
 import shutil
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -34,12 +36,32 @@ from ..modules.policy import save_policy
 from .batched import BatchedLearners
 from .config import LearnerConfig
 
-__all__ = ["SwingUpRun", "RunMismatch", "CheckpointError", "RUN_FORMAT", "LOGGERS"]
+__all__ = ["SwingUpRun", "RunMismatch", "CheckpointError", "RUN_FORMAT", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
 
 #: The ``"format"`` entry of a run checkpoint.
 RUN_FORMAT = "ctrnn_torchrl.run/2"
 #: The TorchRL logger backends a run writes to (``torchrl.record.loggers.get_logger``).
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+#: The package each backend needs beyond torchrl (mlflow: ``mlflow`` or ``mlflow-skinny``).
+LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def check_logger(logger: str, n_learners: int = 1) -> None:
+    """A one-line error if the backend ``logger`` cannot log a run of ``n_learners`` here.
+
+    ``ValueError`` for an unknown backend, or mlflow with more than one learner
+    (TorchRL's ``MLFlowLogger`` logs to the process's one active mlflow run);
+    ``ImportError`` naming the package to install if it is missing.
+    """
+    if logger not in LOGGERS:
+        raise ValueError(f"logger must be one of {LOGGERS}, got {logger!r}.")
+    package = LOGGER_PACKAGES[logger]
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ImportError(f"the {logger} logger needs the package {package!r}, which is not installed "
+                          f"(pip install {package}).")
+    if logger == "mlflow" and n_learners > 1:
+        raise ValueError(f"the mlflow logger logs one learner per process (TorchRL's MLFlowLogger writes to "
+                         f"mlflow's one active run), got {n_learners} learners: use csv, tensorboard or wandb.")
 
 
 _UNREAD = object()
@@ -113,7 +135,8 @@ class SwingUpRun:
 
     Keyword Args:
         logger: a TorchRL logger backend of :data:`LOGGERS` (default ``"csv"``;
-            wandb runs offline, mlflow to a local ``file:`` store).
+            wandb runs offline, one run per learner; mlflow logs to a local
+            ``file:`` store and one learner only; see :func:`check_logger`).
         checkpoint_every: seconds between checkpoints (and at the end, and on
             SIGINT / SIGTERM). A killed run resumes from the last one and redoes
             the updates after it, to the same numbers.
@@ -161,8 +184,7 @@ class SwingUpRun:
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
             raise ValueError(f"two learners would write to one folder and one log: duplicate names {dup}.")
-        if logger not in LOGGERS:
-            raise ValueError(f"logger must be one of {LOGGERS}, got {logger!r}.")
+        check_logger(logger, len(seeds))
         if not checkpoint_every >= 0:
             raise ValueError(f"checkpoint_every must be >= 0 seconds, got {checkpoint_every}.")
         self.out = Path(out)
@@ -238,8 +260,14 @@ class SwingUpRun:
     def _make_logger(self, name: str, state: dict | None):
         kwargs = {}
         if self.logger_type == "wandb":
-            kwargs["wandb_kwargs"] = {"mode": "offline", "project": "ctrnn-torchrl"}
-        if state is not None and self.logger_type in ("csv", "tensorboard", "wandb"):
+            # one wandb run per learner: by default a second wandb.init in a process finishes the first,
+            # and the later learners' scalars went into the first learner's run
+            kwargs["wandb_kwargs"] = {"mode": "offline", "project": "ctrnn-torchrl", "reinit": "create_new"}
+        if self.logger_type == "mlflow":  # mlflow >= 3.10 refuses the file: store get_logger points it at
+            os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+        # TorchRL's TensorboardLogger keeps no state but its folder, and restoring that one nests it
+        # (logs/<name>/<name>): a resumed tensorboard log is a new events file in the same folder.
+        if state is not None and self.logger_type in ("csv", "wandb"):
             return get_logger(self.logger_type, str(self.out / "logs"), name, state_dict=state, **kwargs)
         return get_logger(self.logger_type, str(self.out / "logs"), name, **kwargs)
 
@@ -414,3 +442,6 @@ def _close(logger) -> None:
                 fn()
             except Exception:  # noqa: BLE001
                 pass
+    mlflow = sys.modules.get("mlflow")
+    if mlflow is not None and isinstance(exp, mlflow.ActiveRun):
+        mlflow.end_run()  # the process's one active run: a later run here starts its own
