@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 from ctrnn_torchrl.learners import PER_LEARNER, PRESETS, CheckpointError, LearnerConfig, RunMismatch, SwingUpRun
-from ctrnn_torchrl.learners.run import LOGGERS
+from ctrnn_torchrl.learners.run import LOGGERS, check_logger
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -112,7 +112,9 @@ def build(argv: list[str] | None = None):
     parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override config fields")
     parser.add_argument("--sweep", nargs="*", default=[], metavar="NAME=V1,V2",
                         help=f"grid over per-learner settings {PER_LEARNER}, crossed with the seeds")
-    parser.add_argument("--logger", choices=LOGGERS, default="csv", help="TorchRL logger backend (default csv)")
+    parser.add_argument("--logger", choices=LOGGERS, default="csv",
+                        help="TorchRL logger backend (default csv; the others need their package installed, wandb "
+                             "logs offline, mlflow one learner only)")
     parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                         help="seconds between checkpoints (default 60; also at the end and on Ctrl-C)")
     parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
@@ -168,6 +170,10 @@ def build(argv: list[str] | None = None):
     names = [f"seed{s}" + "".join(f"_{k}{_label(v)}" for k, v in o.items()) for s, o in zip(learner_seeds, overrides)]
     if len(set(names)) != len(names):
         parser.error(f"--sweep {' '.join(args.sweep)}: two settings give one learner name")
+    try:
+        check_logger(args.logger, len(learner_seeds))
+    except (ImportError, ValueError) as err:
+        parser.error(f"--logger {args.logger}: {err}")
     run = SwingUpRun(
         args.out, learner_seeds, config, overrides, names, logger=args.logger,
         checkpoint_every=args.checkpoint_every, write_figures=not args.no_figures, gifs=not args.no_gif,
