@@ -79,12 +79,15 @@ def test_an_unreadable_or_missing_policy_file_is_an_argparse_error_naming_it(tmp
 def test_play_on_the_command_line_exits_2_on_a_bad_file(tmp_path):
     path = tmp_path / "broken.pt"
     path.write_bytes(os.urandom(64))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    # this checkout's package, not whichever one the interpreter has installed (another worktree's)
+    paths = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONPATH": paths}
     proc = subprocess.run([sys.executable, str(PLAY), str(path), "--out", str(tmp_path / "x.gif")],
                           capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 2
     last = proc.stderr.strip().splitlines()[-1]
-    assert last.startswith("play.py: error: ") and str(path) in last and "Traceback" not in proc.stderr
+    assert last.startswith("play.py: error: ") and str(path) in last and "not a readable policy file" in last
+    assert "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize("argv, flag", [

@@ -26,8 +26,10 @@ recipe = _load()
 
 def run(out, *args, env=None, check=True):
     cmd = [sys.executable, str(RECIPE), "--out", str(out), "--checkpoint-every", "0", *args]
+    # this checkout's package, not whichever one the interpreter has installed (another worktree's)
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+                          env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path, **(env or {})})
     if check and proc.returncode:
         raise AssertionError(f"{cmd} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc
