@@ -177,10 +177,10 @@ def write_swingup_gif(
     Cost: the static figure is drawn once and each frame redraws only the
     moving artists (blitting) into matplotlib's ``PillowWriter``; every frame
     shares one 96-colour palette. A 20 s GIF at the defaults (200 frames of
-    560 x 252 px, about 0.27 MB) took 1.3-1.4 s on this project's 2-core
-    machine with a core to itself, 1.9-2.3 s (median 1.9) while both cores
-    were shared with four other busy processes; about 0.4-0.6 s of it is the
-    400-step TorchRL rollout.
+    560 x 252 px, about 0.27 MB) costs 1.3-1.8 s of CPU time on this
+    project's 2-core machine, about 0.5 s of it the 400-step TorchRL
+    rollout: its wall time with a core to itself (measured 1.3-1.4 s), and
+    1.9-2.2 s with the two cores shared among five busy processes.
 
     Args:
         policy: ``TensorDictSequential(CTRNNModule, ActorCriticHead)``, as
