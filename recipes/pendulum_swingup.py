@@ -31,7 +31,7 @@ import torch
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch, SwingUpRun
 from ctrnn_torchrl.learners.cli import add_arguments, parse_learners
-from ctrnn_torchrl.learners.run import LOGGERS
+from ctrnn_torchrl.learners.run import LOGGERS, check_logger
 
 
 def build(argv: list[str] | None = None):
@@ -39,7 +39,9 @@ def build(argv: list[str] | None = None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("runs/swingup"), help="output folder (resumed if it holds a run)")
-    parser.add_argument("--logger", choices=LOGGERS, default="csv", help="TorchRL logger backend (default csv)")
+    parser.add_argument("--logger", choices=LOGGERS, default="csv",
+                        help="TorchRL logger backend (default csv; the others need their package installed, wandb "
+                             "logs offline, mlflow one learner only)")
     parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                         help="seconds between checkpoints (default 60; also at the end and on Ctrl-C)")
     parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
@@ -52,6 +54,10 @@ def build(argv: list[str] | None = None):
     if not args.checkpoint_every >= 0:
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     config, seeds, overrides, names, _ = parse_learners(parser, args)
+    try:
+        check_logger(args.logger, len(seeds))
+    except (ImportError, ValueError) as err:
+        parser.error(f"--logger {args.logger}: {err}")
     run = SwingUpRun(
         args.out, seeds, config, overrides, names, logger=args.logger,
         checkpoint_every=args.checkpoint_every, write_figures=not args.no_figures, gifs=not args.no_gif,
