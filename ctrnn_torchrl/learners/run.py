@@ -32,7 +32,7 @@ from torchrl.record.loggers import get_logger
 
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS
 from ..analysis.report import LearnerRecord, write_learner_outputs, write_summary
-from ..modules.policy import save_policy
+from ..modules.policy import load_policy, save_policy
 from .batched import BatchedLearners
 from .config import LearnerConfig
 
@@ -394,7 +394,8 @@ class SwingUpRun:
             if self.gifs:
                 from ..analysis.animation import write_swingup_gif
 
-                write_swingup_gif(best, target / "swingup.gif", seconds=20.0)
+                # the saved file, which carries the learner's name and its env (integrator, observation)
+                write_swingup_gif(load_policy(target / "policy.pt"), target / "swingup.gif", seconds=20.0)
         text = write_summary(self.records, self.out / "summary.md", config=self.config)
         for lg in self.loggers:
             _close(lg)
