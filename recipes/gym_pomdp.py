@@ -5,12 +5,9 @@ The learner is the library's own :class:`~ctrnn_torchrl.learners.BatchedLearners
 only the environment changes. By default it is Gymnasium's ``Pendulum-v1``
 (observation ``[cos theta, sin theta, theta_dot]``, reward in
 ``[-16.2736, 0]``, random start, 200 steps) with ``theta_dot`` hidden: the task
-of rl-zoo's ``PendulumNoVel-v1``. :func:`make_gym_pomdp_env` builds the batch of
-``n`` tasks that the learners need:
-
-    gymnasium.make_vec(env_id, n, "sync") -> GymWrapper -> HideObservation(hide)
-    -> ObservationNorm (observation bounds -> [0, 1]) -> RewardScaling (reward range -> [0, 1])
-    -> StepCounter(max_steps) -> InitTracker
+of rl-zoo's ``PendulumNoVel-v1``. :func:`~ctrnn_torchrl.envs.make_gym_env` builds the batch of
+``n`` tasks that the learners need (``unit_range=True``: observation and
+reward mapped to ``[0, 1]``).
 
 Each learner's task is seeded with the learner's seed, so a run repeats and a
 learner sees the same episodes whatever batch it runs in. Each trial: every
@@ -36,29 +33,22 @@ import argparse
 import dataclasses
 import functools
 import json
-import math
 import re
 import statistics
 import time
 from pathlib import Path
 from typing import Sequence
 
-import gymnasium
 import torch
 from tqdm import tqdm
 
 from torchrl.data import Bounded
-from torchrl.envs import GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv
+from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
 from ctrnn_torchrl.analysis.metrics import trial_mask
-from ctrnn_torchrl.envs import HideObservation
+from ctrnn_torchrl.envs import REWARD_RANGES, make_gym_env
 from ctrnn_torchrl.learners import PRESETS, BatchedLearners, LearnerConfig
-
-#: Reward ranges of the tasks the recipe knows; others need ``--reward-range``.
-#: Pendulum-v1: ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``|theta| <= pi``,
-#: ``|theta_dot| <= 8``, ``|u| <= 2``.
-REWARD_RANGES = {"Pendulum-v1": (-(math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2), 0.0)}
 
 #: The published recurrent baseline on the same task (rl-baselines3-zoo, benchmark.md).
 ANCHOR = {
@@ -88,29 +78,8 @@ def make_gym_pomdp_env(
     reward_range: tuple[float, float] | None = None,
     seeds: Sequence[int] | None = None,
 ) -> TransformedEnv:
-    """``num_envs`` copies of a Gymnasium task as one TorchRL env, with observation entries hidden.
-
-    The env :class:`~ctrnn_torchrl.learners.BatchedLearners` expects of an
-    ``env_factory``: batch size ``(num_envs,)``, an ``"observation"`` mapped to
-    ``[0, 1]`` from the task's observation bounds
-    (:class:`~torchrl.envs.ObservationNorm`), a reward mapped to ``[0, 1]`` from
-    ``reward_range`` (:class:`~torchrl.envs.RewardScaling`), a
-    :class:`~torchrl.envs.StepCounter` and an :class:`~torchrl.envs.InitTracker`.
-    The tasks run in-process (a Gymnasium ``SyncVectorEnv`` without auto-reset,
-    wrapped by :class:`~torchrl.envs.GymWrapper`), which is faster than
-    ``GymEnv(env_id, num_envs=n)``'s worker processes for cheap tasks.
-
-    Args:
-        num_envs: the number of tasks (learners).
-        env_id: a Gymnasium id with a box observation of finite bounds (after
-            hiding) and a one-dimensional box action.
-
-    Keyword Args:
-        hide: the observation entries to hide (:class:`~ctrnn_torchrl.envs.HideObservation`).
-        max_steps: steps per episode, at most the task's own time limit.
-        reward_range: ``(low, high)`` of the per-step reward; defaults to
-            :data:`REWARD_RANGES` ``[env_id]``.
-        seeds: one Gymnasium seed per task (``None``: unseeded).
+    """``num_envs`` copies of a Gymnasium task for the learners: :func:`~ctrnn_torchrl.envs.make_gym_env`
+    with observation and reward mapped to ``[0, 1]``, checked for the one bounded action the CTRNN drives.
 
     Examples:
         >>> env = make_gym_pomdp_env(3, seeds=[0, 1, 2])
@@ -119,41 +88,11 @@ def make_gym_pomdp_env(
         >>> bool(env.rollout(200)["next", "reward"].min() >= 0)
         True
     """
-    if reward_range is None:
-        if env_id not in REWARD_RANGES:
-            raise ValueError(
-                f"no known reward range for {env_id!r} (known: {sorted(REWARD_RANGES)}); pass reward_range=(low, high)."
-            )
-        reward_range = REWARD_RANGES[env_id]
-    r_low, r_high = map(float, reward_range)
-    if not r_high > r_low:
-        raise ValueError(f"reward_range must be (low, high) with high > low, got {reward_range}.")
-    if seeds is not None and len(seeds) != num_envs:
-        raise ValueError(f"need one seed per task ({num_envs}), got {len(seeds)}.")
-    limit = gymnasium.spec(env_id).max_episode_steps
-    if limit is not None and max_steps > limit:
-        raise ValueError(f"max_steps={max_steps} exceeds {env_id}'s time limit of {limit} steps.")
-    tasks = gymnasium.make_vec(
-        env_id, num_envs=num_envs, vectorization_mode="sync",
-        vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.DISABLED},
-    )
-    env = TransformedEnv(GymWrapper(tasks), HideObservation(list(hide)))
+    env = make_gym_env(env_id, num_envs, hide=hide, max_steps=max_steps, unit_range=True,
+                       reward_range=reward_range, seeds=seeds)
     action = env.action_spec_unbatched
     if not isinstance(action, Bounded) or action.shape != (1,):
         raise ValueError(f"{env_id}: the CTRNN drives one bounded action, got the action spec {action}.")
-    obs = env.observation_spec_unbatched["observation"]
-    low, high = (obs.space.low, obs.space.high) if isinstance(obs, Bounded) else (None, None)
-    if low is None or not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
-        raise ValueError(
-            f"{env_id}: the visible observation needs finite bounds to be mapped to [0, 1], got {obs}; "
-            "hide the unbounded entries."
-        )
-    env.append_transform(ObservationNorm(loc=low, scale=high - low, in_keys=["observation"], standard_normal=True))
-    env.append_transform(RewardScaling(loc=r_low, scale=r_high - r_low, standard_normal=True))
-    env.append_transform(StepCounter(max_steps))
-    env.append_transform(InitTracker())
-    if seeds is not None:
-        env.reset(seed=[int(s) for s in seeds])  # Gymnasium's vector reset: one seed per task
     return env
 
 

@@ -1,0 +1,167 @@
+"""Gymnasium tasks with part of the observation hidden, as one batched TorchRL env (a POMDP)."""
+from __future__ import annotations
+
+import importlib
+import math
+from typing import Sequence
+
+import torch
+from torchrl.data import Bounded, Categorical, OneHot
+from torchrl.envs import GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv
+
+from .transforms import HideObservation
+
+__all__ = ["REWARD_RANGES", "gym_spec", "make_gym_env"]
+
+#: Per-step reward ranges of the tasks whose reward the library knows how to map to ``[0, 1]``.
+#: Pendulum-v1: ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``|theta| <= pi``,
+#: ``|theta_dot| <= 8``, ``|u| <= 2``; CartPole-v1: 1 per step.
+REWARD_RANGES = {
+    "Pendulum-v1": (-(math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2), 0.0),
+    "CartPole-v1": (0.0, 1.0),
+}
+
+
+def gym_spec(env_id: str):
+    """The Gymnasium ``EnvSpec`` of ``env_id``, importing ``module`` first for a ``"module:EnvId"`` id.
+
+    Raises ``ValueError`` naming the id if the module cannot be imported or the id is not registered.
+
+    Examples:
+        >>> gym_spec("gymnasium.envs.classic_control:CartPole-v1").max_episode_steps
+        500
+    """
+    import gymnasium
+
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"env_id must be a non-empty Gymnasium id, got {env_id!r}.")
+    module, sep, name = env_id.rpartition(":")
+    if sep:
+        if not module or not name:
+            raise ValueError(f"env_id {env_id!r}: expected 'EnvId' or 'module:EnvId'.")
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ValueError(f"env_id {env_id!r}: cannot import module {module!r} ({err}).") from None
+    try:
+        return gymnasium.spec(name)
+    except gymnasium.error.Error as err:
+        raise ValueError(f"env_id {env_id!r}: not a registered Gymnasium id ({err}).") from None
+
+
+def make_gym_env(
+    env_id: str,
+    num_envs: int = 1,
+    *,
+    hide: Sequence[int] = (),
+    max_steps: int | None = None,
+    unit_range: bool = False,
+    reward_range: tuple[float, float] | None = None,
+    seeds: int | Sequence[int] | None = None,
+) -> TransformedEnv:
+    """``num_envs`` copies of a Gymnasium task as one TorchRL env of batch size ``(num_envs,)``.
+
+    The chain is::
+
+        gymnasium.make_vec(env_id, num_envs, vectorization_mode="sync", autoreset disabled)
+        -> GymWrapper -> HideObservation(hide) (if any)
+        -> ObservationNorm + RewardScaling to [0, 1] (if unit_range)
+        -> StepCounter(max_steps) -> InitTracker
+
+    The tasks step in-process (a ``SyncVectorEnv``), which for cheap tasks is
+    faster than ``GymEnv(env_id, num_envs=n)``'s worker processes. With
+    autoreset disabled, TorchRL resets finished tasks alone (a ``"_reset"``
+    mask, as a :class:`~torchrl.collectors.Collector` sends), so the env serves
+    both whole-batch rollouts and collectors. ``"is_init"`` marks each episode's
+    first step: the recurrent modules reset their state there.
+
+    ``unit_range=True`` maps ``"observation"`` to ``[0, 1]`` from the visible
+    entries' bounds (they must be finite) and the reward to ``[0, 1]`` from
+    ``reward_range``, as the CTRNN learners (sigmoid units) need; a PPO agent
+    does without (``unit_range=False``, the task's own scales).
+
+    Args:
+        env_id: a Gymnasium id, or ``"module:EnvId"`` to import ``module`` (which
+            registers the id) first. A box observation; any action space
+            TorchRL maps (box, discrete).
+        num_envs: the number of tasks in the batch.
+
+    Keyword Args:
+        hide: observation entries to remove (:class:`~ctrnn_torchrl.envs.HideObservation`).
+        max_steps: steps per episode (:class:`~torchrl.envs.StepCounter`), at most
+            the task's own time limit; ``None`` for that limit.
+        unit_range: map observation and reward to ``[0, 1]``.
+        reward_range: ``(low, high)`` of the per-step reward, for ``unit_range``;
+            defaults to :data:`REWARD_RANGES` ``[env_id]``.
+        seeds: one Gymnasium seed per task, or one int ``s`` for ``s, s+1, ...``
+            (``None``: unseeded). The first reset seeds the tasks, so a run
+            repeats and a task sees the same episodes whatever batch it is in.
+
+    Examples:
+        >>> env = make_gym_env("Pendulum-v1", 3, hide=[2], seeds=0)  # theta_dot hidden
+        >>> env.batch_size, env.observation_spec["observation"].shape
+        (torch.Size([3]), torch.Size([3, 2]))
+        >>> rollout = env.rollout(5)
+        >>> rollout["is_init"][:, 0].all().item(), rollout["step_count"][0, -1].item()
+        (True, 4)
+        >>> cartpole = make_gym_env("CartPole-v1", 2, hide=[1, 3], unit_range=True, seeds=[7, 8])
+        >>> type(cartpole.action_spec).__name__, cartpole.observation_spec["observation"].shape
+        ('OneHot', torch.Size([2, 2]))
+    """
+    import gymnasium
+
+    spec = gym_spec(env_id)
+    if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}.")
+    limit = spec.max_episode_steps
+    if max_steps is None:
+        max_steps = limit
+    elif not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1 or None, got {max_steps!r}.")
+    elif limit is not None and max_steps > limit:
+        raise ValueError(f"max_steps={max_steps} exceeds {env_id}'s time limit of {limit} steps.")
+    if isinstance(seeds, int) and not isinstance(seeds, bool):
+        seeds = [seeds + k for k in range(num_envs)]
+    if seeds is not None:
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != num_envs:
+            raise ValueError(f"seeds: need one seed per task ({num_envs}), got {len(seeds)}.")
+    if unit_range:
+        if reward_range is None:
+            if spec.id not in REWARD_RANGES:
+                raise ValueError(
+                    f"no known reward range for {env_id!r} (known: {sorted(REWARD_RANGES)}); "
+                    "pass reward_range=(low, high)."
+                )
+            reward_range = REWARD_RANGES[spec.id]
+        r_low, r_high = map(float, reward_range)
+        if not (math.isfinite(r_low) and math.isfinite(r_high) and r_high > r_low):
+            raise ValueError(f"reward_range must be (low, high) with finite high > low, got {reward_range}.")
+    tasks = gymnasium.make_vec(
+        spec.id, num_envs=num_envs, vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.DISABLED},
+    )
+    env = TransformedEnv(GymWrapper(tasks))
+    obs = env.observation_spec_unbatched.get("observation", None)
+    if obs is None or obs.ndim != 1:
+        raise ValueError(f"{env_id}: needs a one-dimensional box observation, got {obs}.")
+    action = env.action_spec_unbatched
+    if not isinstance(action, (Bounded, Categorical, OneHot)):
+        raise ValueError(f"{env_id}: needs a box or discrete action space, got the action spec {action}.")
+    if hide:
+        env.append_transform(HideObservation(list(hide)))
+    if unit_range:
+        obs = env.observation_spec_unbatched["observation"]
+        low, high = (obs.space.low, obs.space.high) if isinstance(obs, Bounded) else (None, None)
+        if low is None or not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ValueError(
+                f"{env_id}: unit_range needs finite bounds on the visible observation, got {obs}; "
+                "hide the unbounded entries or pass unit_range=False."
+            )
+        env.append_transform(ObservationNorm(loc=low, scale=high - low, in_keys=["observation"], standard_normal=True))
+        env.append_transform(RewardScaling(loc=r_low, scale=r_high - r_low, standard_normal=True))
+    env.append_transform(StepCounter(max_steps))
+    env.append_transform(InitTracker())
+    if seeds is not None:
+        env.reset(seed=seeds)  # Gymnasium's vector reset: one seed per task
+    return env
