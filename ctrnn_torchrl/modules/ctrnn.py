@@ -77,6 +77,11 @@ class CTRNNModule(TensorDictModuleBase):
             Defaults to ``False``.
         cell: a :class:`CTRNNCell` to wrap, instead of the size and cell
             arguments above.
+        fused: in recurrent mode, run the sequence with the hand-written BPTT
+            (:meth:`CTRNNCell.scan_states` with ``fused=True``: the native
+            kernels where they are built). The same values, many times faster to
+            differentiate over long sequences, but first-order only and not
+            under :func:`torch.vmap`. Defaults to ``False``.
 
     Attributes:
         cell: the wrapped :class:`CTRNNCell`.
@@ -138,6 +143,7 @@ class CTRNNModule(TensorDictModuleBase):
         out_keys: Sequence[NestedKey] | None = None,
         default_recurrent_mode: bool | None = None,
         cell: CTRNNCell | None = None,
+        fused: bool = False,
     ) -> None:
         super().__init__()
         if cell is None:
@@ -184,6 +190,7 @@ class CTRNNModule(TensorDictModuleBase):
         self.in_keys = in_keys
         self.out_keys = out_keys
         self._recurrent_mode = default_recurrent_mode
+        self.fused = bool(fused)
 
     def make_tensordict_primer(self):
         """Makes the :class:`~torchrl.envs.TensorDictPrimer` of the recurrent state.
@@ -265,7 +272,7 @@ class CTRNNModule(TensorDictModuleBase):
         if seq:
             # The state entering the sequence is the one at its first step.
             u0 = x.new_zeros(batch[:-1] + (cell.state_size,)) if u is None else u[..., 0, :]
-            states = cell.scan_states(x, u0, is_init)
+            states = cell.scan_states(x, u0, is_init, fused=self.fused)
         else:
             u0 = x.new_zeros(batch + (cell.state_size,)) if u is None else u
             states = cell.scan_states(x.unsqueeze(-2), u0, is_init.unsqueeze(-2)).squeeze(-2)
