@@ -84,7 +84,7 @@ GENERIC_DEFAULTS = dict(num_envs=8, frames_per_batch=1024, seq_len=64, epochs=10
                         obs_norm="stats")
 
 #: CTRNN settings ``--set NAME=VALUE`` may change (CTRNNModule keyword arguments).
-CTRNN_SETTINGS = {"tau": 2.0, "learn_tau": False, "psi": 4.0}
+CTRNN_SETTINGS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0}
 
 #: Gymnasium seeds of the evaluation episodes (episode j of every evaluation starts from EVAL_SEED + j).
 EVAL_SEED = 1_000_000
@@ -131,9 +131,13 @@ def parse_set(items: list[str], hidden: int) -> dict:
             if len(values) not in (1, hidden):
                 raise ValueError(f"tau: expected one value or one per unit (--hidden {hidden}), got {len(values)}")
             value = float(values[0]) if len(values) == 1 else [float(v) for v in values]
-        else:  # psi
+        elif name == "psi":
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
                 raise ValueError(f"psi: expected a number > 0, got {text!r}")
+            value = float(value)
+        else:  # init_gain
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
+                raise ValueError(f"init_gain: expected a number >= 0, got {text!r}")
             value = float(value)
         out[name] = value
     if out["learn_tau"] and min(out["tau"] if isinstance(out["tau"], list) else [out["tau"]]) <= 1:
@@ -276,8 +280,27 @@ def make_core(kind: str, args, input_size: int, name: str) -> TensorDictModule:
                           in_keys=["observation", f"{name}_h", f"{name}_c", "is_init"],
                           out_keys=[f"{name}_embed", ("next", f"{name}_h"), ("next", f"{name}_c")])
     c = args.ctrnn
-    return CTRNNModule(input_size, h, 0, h, feedback=range(h), tau=c["tau"], learn_tau=c["learn_tau"], psi=c["psi"],
+    core = CTRNNModule(input_size, h, 0, h, feedback=range(h), tau=c["tau"], learn_tau=c["learn_tau"], psi=c["psi"],
                        out_key=f"{name}_embed", context_key=None, recurrent_state=f"{name}_state", fused=True)
+    if c["init_gain"] > 0:
+        init_ctrnn(core.cell, c["init_gain"])
+    return core
+
+
+def init_ctrnn(cell, gain: float) -> None:
+    """Weights ``N(0, gain^2 / fan_in)`` and biases that centre each sigmoid layer at its inputs' midpoint.
+
+    :class:`~ctrnn_torchrl.modules.CTRNNCell`'s own init (uniform, ``1/sqrt(fan_in)``)
+    leaves every sigmoid near 0.5, so the features barely move with the input;
+    sigmoid's slope is 1/4 at 0, hence a gain of about 4 for unit-slope layers.
+    The recurrent inputs and the hidden units sit near 0.5, so the biases
+    subtract ``0.5 * W.sum(0)`` to start each pre-activation near 0.
+    """
+    with torch.no_grad():
+        for w in (cell.w_in, cell.w_rec, cell.w_out):
+            w.normal_(0.0, gain / math.sqrt(w.shape[0]))
+        cell.b_hidden.copy_(-0.5 * cell.w_rec.sum(0))
+        cell.b_out.copy_(-0.5 * cell.w_out.sum(0))
 
 
 def mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
@@ -318,21 +341,30 @@ def core_parameters(cores) -> int:
 # ----------------------------------------------------------------------------- evaluation
 
 
-def evaluate(args, actor, cores, obs_norm, episodes: int) -> dict:
-    """``episodes`` noise-free episodes of the deterministic policy, one per env of a fresh batch.
+def eval_rollout(args, actor, cores, obs_norm, episodes: int):
+    """One noise-free rollout of the deterministic policy over a fresh batch of ``episodes`` envs, ``[episodes, T]``.
 
     Env ``j`` is seeded ``EVAL_SEED + j`` (the same starts at every evaluation
-    and for every core); the primer and ``"is_init"`` reset each core's state at
-    the episode start. Returns the per-episode returns (the task's own reward),
-    and for the swing-up whether each trial ends balanced.
+    and for every core). The cores' primers zero the recurrent state at every
+    reset and ``"is_init"`` makes the cores restart from it, so each episode
+    starts from the zero state. ``T`` is the task's episode length; an env whose
+    episode ends early is reset and runs on (outside its first episode).
     """
     env = make_env(args, episodes, EVAL_SEED, obs_norm)
     for core in cores:
         env.append_transform(core.make_tensordict_primer())
-    steps = _episode_steps(args)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
-        rollout = env.rollout(steps, actor, break_when_any_done=False)
+        rollout = env.rollout(_episode_steps(args), actor, break_when_any_done=False)
     env.close()
+    return rollout
+
+
+def evaluate(args, actor, cores, obs_norm, episodes: int) -> dict:
+    """The returns (task's own reward) and lengths of the first episode of each env of :func:`eval_rollout`.
+
+    For the swing-up, also whether each trial ends balanced (:func:`~ctrnn_torchrl.analysis.metrics.is_balanced`).
+    """
+    rollout = eval_rollout(args, actor, cores, obs_norm, episodes)
     done = rollout["next", "done"].squeeze(-1)
     mask = trial_mask(done)
     returns = (rollout["next", "reward"].squeeze(-1) * mask).sum(-1)
@@ -368,7 +400,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=args.clip, entropy_coeff=args.entropy_coef,
                           critic_coeff=args.critic_coef, loss_critic_type="l2", normalize_advantage=True)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
-    batches = args.frames // args.frames_per_batch
+    batches = -(-args.frames // args.frames_per_batch)  # whole batches, at least --frames (as SB3 counts)
     frames_total = batches * args.frames_per_batch
     if not args.constant_lr:
         sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda k: 1 - k / (batches * args.epochs * args.minibatches))

@@ -1,0 +1,151 @@
+"""The recurrent PPO recipe: it runs end to end for every core and task kind, and its evaluation is sound."""
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("ppo_pomdp", ROOT / "recipes" / "ppo_pomdp.py")
+ppo = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ppo)
+
+# Two batches of 2 envs x 100 steps, trained in chunks of 50 steps; tiny networks.
+TINY = ["--num-envs", "2", "--frames-per-batch", "200", "--seq-len", "50", "--frames", "400", "--epochs", "2",
+        "--minibatches", "2", "--evals", "2", "--eval-episodes", "3", "--hidden", "8", "--head", "8"]
+
+
+def _check_run(out: Path, cores, seeds, frames=400):
+    for core in cores:
+        for seed in seeds:
+            m = json.loads((out / core / f"seed{seed}" / "metrics.json").read_text())
+            assert m["core"] == core and m["seed"] == seed and m["frames"] == frames
+            assert [e["frames"] for e in m["evals"]] == [frames // 2, frames]
+            assert m["final_eval_return"] == m["evals"][-1]["return_mean"]
+            assert all(math.isfinite(e["return_mean"]) and e["return_std"] >= 0 for e in m["evals"])
+            assert m["steps_per_s"] > 0 and m["wall_s"] > 0 and m["core_parameters"] > 0
+            assert list((out / core / f"seed{seed}" / "logs").rglob("loss_objective.csv"))
+    summary = (out / "summary.md").read_text()
+    for core in cores:
+        assert f"| {core} | {len(seeds)} |" in summary
+    assert (out / "learning_curve.png").stat().st_size > 1000
+    return summary
+
+
+def test_all_cores_on_pendulum_without_velocity(tmp_path):
+    assert ppo.main(["--core", "ctrnn", "gru", "lstm", "--seeds", "0", "--out", str(tmp_path)] + TINY) == 0
+    _check_run(tmp_path, ["ctrnn", "gru", "lstm"], [0])
+    m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
+    assert m["task"] == "Pendulum-v1" and m["hidden"] == [2]
+    # Pendulum-v1's per-step reward lies in [-16.27, 0]: 200-step returns in [-3255, 0].
+    assert all(-3255 <= e["return_mean"] <= 0 for e in m["evals"])
+    # The same hidden budget: H recurrent units each; the LSTM's four gates cost the most parameters.
+    params = {c: json.loads((tmp_path / c / "seed0" / "metrics.json").read_text())["core_parameters"]
+              for c in ("ctrnn", "gru", "lstm")}
+    assert params["ctrnn"] < params["gru"] < params["lstm"]
+
+
+def test_discrete_actions_and_learnt_tau_on_cartpole(tmp_path):
+    argv = ["--env-id", "CartPole-v1", "--core", "ctrnn", "--seeds", "0-1", "--set", "learn_tau=True", "tau=3",
+            "--out", str(tmp_path)] + TINY
+    assert ppo.main(argv) == 0
+    _check_run(tmp_path, ["ctrnn"], [0, 1])
+    m0, m1 = (json.loads((tmp_path / "ctrnn" / f"seed{s}" / "metrics.json").read_text()) for s in (0, 1))
+    assert m0["hidden"] == [1, 3]
+    assert all(1 <= e["return_mean"] <= 500 for e in m0["evals"])
+    # tau was learnt: it moved away from 3, per unit, in both cores.
+    taus = torch.tensor(m0["ctrnn_tau"])
+    assert taus.shape == (2, 8) and (taus - 3).abs().max() > 1e-4 and (taus > 1).all()
+    assert m0["evals"] != m1["evals"] or m0["ctrnn_tau"] != m1["ctrnn_tau"]  # the seeds differ
+
+
+def test_swingup_reports_the_balance_test(tmp_path):
+    argv = ["--env", "swingup", "--core", "gru", "--num-envs", "2", "--frames-per-batch", "240", "--seq-len", "120",
+            "--frames", "480", "--epochs", "1", "--minibatches", "2", "--evals", "1", "--eval-episodes", "2",
+            "--hidden", "8", "--head", "8", "--out", str(tmp_path)]
+    assert ppo.main(argv) == 0
+    m = json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())
+    assert m["task"] == "swingup" and m["frames"] == 480
+    assert [c["frames"] for c in m["balance_checks"]] == [240, 480]
+    assert m["first_balance_frames"] is None or m["first_balance_frames"] in (240, 480)
+    # The swing-up is deterministic from rest: every noise-free trial is the same.
+    assert m["evals"][0]["return_std"] == pytest.approx(0.0, abs=1e-4)
+    assert 0 <= m["final_eval_return"] <= 120 or m["final_eval_return"] < 0  # r in [0, 1], -1 on over-rotation
+    assert "first balance" in (tmp_path / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("core", ["ctrnn", "lstm"])
+def test_evaluation_is_deterministic_and_resets_the_state(core):
+    args = ppo.parse_args(["--env-id", "CartPole-v1", "--core", core, "--hidden", "8", "--head", "8"])
+    torch.manual_seed(0)
+    obs_norm = ppo.fit_obs_norm(args, 0)
+    env = ppo.make_env(args, 2, 0, obs_norm)
+    actor, critic, cores = ppo.make_agent(core, args, env)
+    first = ppo.eval_rollout(args, actor, cores, obs_norm, 4)
+    second = ppo.eval_rollout(args, actor, cores, obs_norm, 4)
+    torch.testing.assert_close(first["action"], second["action"], rtol=0, atol=0)
+    assert ppo.evaluate(args, actor, cores, obs_norm, 4) == ppo.evaluate(args, actor, cores, obs_norm, 4)
+    # Episode j starts from the same seed in any batch: the first 2 of 4 episodes are those of a batch of 2.
+    assert ppo.evaluate(args, actor, cores, obs_norm, 2)["returns"] == ppo.evaluate(
+        args, actor, cores, obs_norm, 4)["returns"][:2]
+    # An untrained policy drops the pole early, so the rollout holds later episodes: at every episode start
+    # ("is_init") the state entering the step is zero, and elsewhere it is not.
+    state_keys = [k for k in cores[0].in_keys if k not in ("observation", "is_init")]
+    is_init = first["is_init"].squeeze(-1)
+    assert is_init[:, 0].all() and is_init[:, 1:].any()
+    for key in state_keys:
+        state = first[key].flatten(2).abs().amax(-1)
+        assert (state[is_init] == 0).all() and (state[~is_init] > 0).all()
+    # The core itself resets where is_init is set: a non-zero state entering an episode start changes nothing.
+    step = first[:, 0].select(*cores[0].in_keys)
+    noisy = step.clone()
+    for key in state_keys:
+        noisy[key] = torch.randn_like(noisy[key])
+    with torch.no_grad():
+        torch.testing.assert_close(cores[0](step.clone())[cores[0].out_keys[0]],
+                                   cores[0](noisy)[cores[0].out_keys[0]])
+
+
+def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    cases = [
+        (["--core", "rnn"], "--core"),
+        (["--core", "gru", "gru"], "--core"),
+        (["--set", "tau=0.5"], "tau"),
+        (["--set", "tau=[2,3]"], "one per unit"),
+        (["--set", "depth=3"], "NAME=VALUE"),
+        (["--set", "learn_tau=yes"], "learn_tau"),
+        (["--set", "learn_tau=True", "tau=1"], "tau > 1"),
+        (["--seq-len", "100"], "--seq-len"),
+        (["--frames", "100"], "--frames"),
+        (["--env-id", "NoSuchEnv-v0"], "--env-id"),
+        (["--env-id", "no_such_module:Thing-v0"], "no_such_module"),
+        (["--env", "swingup", "--hide", "0"], "--hide"),
+        (["--gamma", "1.5"], "--gamma"),
+        (["--seeds", "2-1"], "--seeds"),
+    ]
+    for argv, needle in cases:
+        with pytest.raises(SystemExit) as exc:
+            ppo.main(argv + ["--out", str(out)])
+        assert exc.value.code == 2, argv
+        assert needle in capsys.readouterr().err, argv
+        assert not out.exists()
+
+
+def test_module_env_id(tmp_path, monkeypatch):
+    """A ``module:EnvId`` id: the module registers the task when imported."""
+    (tmp_path / "my_tasks.py").write_text(
+        "import gymnasium\n"
+        "from gymnasium.envs.classic_control import CartPoleEnv\n"
+        "gymnasium.register('MyCartPole-v0', entry_point=CartPoleEnv, max_episode_steps=50)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    args = ppo.parse_args(["--env-id", "my_tasks:MyCartPole-v0", "--hide", "1,3"])
+    assert args.task == "MyCartPole-v0" and args.hide == [1, 3]
+    env = ppo.make_env(args, 2, 0, None)
+    assert env.observation_spec["observation"].shape == (2, 2)
+    assert env.rollout(60, break_when_any_done=False)["next", "step_count"].max() <= 50
