@@ -31,7 +31,9 @@ a noise-free 120-step trial from rest that ends balanced
     python recipes/ppo_pomdp.py --env swingup --core ctrnn gru --frames 600000 --out runs/ppo_swingup
 
 Per core and seed it writes ``OUT/<core>/seed<N>/metrics.json`` and a CSV log
-(TorchRL ``CSVLogger``); over them ``OUT/summary.md`` and ``OUT/learning_curve.png``.
+(TorchRL ``CSVLogger``); over them ``OUT/summary.md`` and ``OUT/learning_curve.png``
+(``python recipes/ppo_pomdp.py --report OUT`` rebuilds these two from the
+``metrics.json`` files, e.g. after running the cores as separate commands).
 Defaults per task (``TASK_DEFAULTS``) start from rl-baselines3-zoo's ``ppo_lstm``
 settings for PendulumNoVel-v1 and CartPoleNoVel-v1.
 """
@@ -148,6 +150,8 @@ def parse_set(items: list[str], hidden: int) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     """The recipe's flags; ``None`` defaults come from :data:`TASK_DEFAULTS`."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--report", type=Path, metavar="OUT",
+                   help="only rebuild OUT/summary.md and OUT/learning_curve.png from OUT/*/seed*/metrics.json")
     p.add_argument("--core", nargs="+", default=["ctrnn"], help=f"recurrent core(s): {', '.join(CORES)}")
     p.add_argument("--env", choices=("gym", "swingup"), default="gym",
                    help="gym: a Gymnasium id (--env-id); swingup: the paper's task from the angle alone")
@@ -500,7 +504,7 @@ def write_summary(args, results: dict[str, list[dict]]) -> str:
     """``OUT/summary.md``: per core, mean ± std over seeds (population std)."""
     task = "the swing-up from the angle alone" if args.env == "swingup" else f"{args.task}, entries {args.hide} hidden"
     lines = [f"# PPO with a recurrent core on {task}", "",
-             f"{args.frames} frames per run, seeds {args.seeds}, {args.hidden} recurrent units per core; "
+             f"{next(iter(results.values()))[0]['frames']} frames per run, seeds {args.seeds}, {args.hidden} recurrent units per core; "
              f"final eval: {args.eval_episodes} noise-free episodes; mean ± std over seeds.", ""]
     head = "| core | seeds | final eval return | per seed | steps/s | s per 1k steps | core params |"
     sep = "|---|---|---|---|---|---|---|"
@@ -544,8 +548,41 @@ def plot_curves(args, results: dict[str, list[dict]]) -> None:
     plt.close(fig)
 
 
+def report(out: Path) -> str:
+    """Rebuilds ``summary.md`` and ``learning_curve.png`` from the ``metrics.json`` files under ``out``.
+
+    For runs made by separate commands (or cut short), e.g. one core at a time into one ``--out``.
+    """
+    results: dict[str, list[dict]] = {}
+    for path in sorted(out.glob("*/seed*/metrics.json")):
+        m = json.loads(path.read_text())
+        results.setdefault(m["core"], []).append(m)
+    if not results:
+        raise FileNotFoundError(f"no */seed*/metrics.json under {out}")
+    first = next(iter(results.values()))[0]
+    args = argparse.Namespace(**first["settings"])
+    args.out = out
+    args.frames = first["frames"]
+    args.seeds = sorted({m["seed"] for runs in results.values() for m in runs})
+    results = {c: sorted(results[c], key=lambda m: m["seed"]) for c in CORES if c in results}
+    plot_curves(args, results)
+    return write_summary(args, results)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--report"]:
+        if len(argv) != 2:
+            build_parser().error("--report takes one folder and no other flag: --report OUT")
+        try:
+            print(report(Path(argv[1])))
+        except FileNotFoundError as err:
+            build_parser().error(f"--report: {err}")
+        return 0
     args = parse_args(argv)
+    if args.report is not None:
+        build_parser().error("--report takes one folder and no other flag: --report OUT")
     torch.set_num_threads(1)
     results = {}
     for kind in args.core:

@@ -47,6 +47,13 @@ def test_all_cores_on_pendulum_without_velocity(tmp_path):
     params = {c: json.loads((tmp_path / c / "seed0" / "metrics.json").read_text())["core_parameters"]
               for c in ("ctrnn", "gru", "lstm")}
     assert params["ctrnn"] < params["gru"] < params["lstm"]
+    # --report rebuilds the summary and the figure from the metrics files alone.
+    summary = (tmp_path / "summary.md").read_text()
+    (tmp_path / "summary.md").unlink()
+    (tmp_path / "learning_curve.png").unlink()
+    assert ppo.main(["--report", str(tmp_path)]) == 0
+    assert (tmp_path / "summary.md").read_text() == summary
+    assert (tmp_path / "learning_curve.png").exists()
 
 
 def test_discrete_actions_and_learnt_tau_on_cartpole(tmp_path):
