@@ -523,3 +523,25 @@ def test_ctrnn_module_refuses_a_nan_observation_naming_the_key_and_index():
     td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
     with pytest.raises(ValueError, match=r"non-finite 'observation' at batch index \(2,\)"):
         module(td)
+
+
+def test_ctrnn_module_fused_matches_the_autograd_scan():
+    """CTRNNModule(fused=True): the same outputs and gradients in recurrent mode, resets included."""
+    torch.manual_seed(0)
+    plain = CTRNNModule(2, 8, 2, 6, feedback=(0, 3), tau=[2.0, 3, 4, 5, 6, 7, 8, 9], learn_tau=True)
+    fused = CTRNNModule(2, 8, 2, 6, feedback=(0, 3), tau=[2.0, 3, 4, 5, 6, 7, 8, 9], learn_tau=True, fused=True)
+    fused.load_state_dict(plain.state_dict())
+    is_init = torch.zeros(3, 40, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    is_init[1, 17] = True
+    td = TensorDict({"observation": torch.randn(3, 40, 2), "is_init": is_init,
+                     "recurrent_state_ctrnn": torch.randn(3, 40, 8)}, [3, 40])
+    weights = torch.randn(3, 40, 6)
+    with set_recurrent_mode(True):
+        outs = [m(td.clone())["ctrnn_output"] for m in (plain, fused)]
+    torch.testing.assert_close(outs[1], outs[0], atol=1e-6, rtol=0)
+    for out in outs:
+        (out * weights).sum().backward()
+    for (name, p), q in zip(plain.named_parameters(), fused.parameters()):
+        assert p.grad.abs().sum() > 0, name
+        torch.testing.assert_close(q.grad, p.grad, atol=1e-5, rtol=1e-4, msg=name)
