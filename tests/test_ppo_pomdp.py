@@ -57,9 +57,8 @@ def test_all_cores_on_pendulum_without_velocity(tmp_path):
 
 
 def test_discrete_actions_and_learnt_tau_on_cartpole(tmp_path):
-    argv = ["--env-id", "CartPole-v1", "--core", "ctrnn", "--seeds", "0-1", "--set", "learn_tau=True", "tau=3",
-            "--out", str(tmp_path)] + TINY
-    assert ppo.main(argv) == 0
+    base = ["--env-id", "CartPole-v1", "--core", "ctrnn", "--set", "learn_tau=True", "tau=3"] + TINY
+    assert ppo.main(base + ["--seeds", "0-1", "--out", str(tmp_path)]) == 0
     _check_run(tmp_path, ["ctrnn"], [0, 1])
     m0, m1 = (json.loads((tmp_path / "ctrnn" / f"seed{s}" / "metrics.json").read_text()) for s in (0, 1))
     assert m0["hidden"] == [1, 3]
@@ -68,6 +67,11 @@ def test_discrete_actions_and_learnt_tau_on_cartpole(tmp_path):
     taus = torch.tensor(m0["ctrnn_tau"])
     assert taus.shape == (2, 8) and (taus - 3).abs().max() > 1e-4 and (taus > 1).all()
     assert m0["evals"] != m1["evals"] or m0["ctrnn_tau"] != m1["ctrnn_tau"]  # the seeds differ
+    # A seed repeats: the same command gives the same evaluations and the same learnt tau.
+    again = tmp_path / "again"
+    assert ppo.main(base + ["--seeds", "0", "--out", str(again)]) == 0
+    m0_again = json.loads((again / "ctrnn" / "seed0" / "metrics.json").read_text())
+    assert m0_again["evals"] == m0["evals"] and m0_again["ctrnn_tau"] == m0["ctrnn_tau"]
 
 
 def test_swingup_reports_the_balance_test(tmp_path):
