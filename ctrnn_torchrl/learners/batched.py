@@ -414,6 +414,9 @@ class BatchedLearners:
             if self.config.latest_gate == "population":
                 latest = rollout.clone(False)
                 latest.set("gate_input", self._population_gate(rollout))
+            elif self.config.latest_gate == "critic_only":  # the critic (and prediction) learn them, the actor not
+                latest = rollout.clone(False)
+                latest.set("gate_input", torch.full(rollout.shape, -1e4))
         losses = self.train(latest)
         for _ in range(self.trials_per_update):  # the schedules count trials
             self.scheduler.step()
@@ -428,11 +431,11 @@ class BatchedLearners:
             "returns": returns, "stored": stored, "holds": holds, "rollout": rollout, "losses": losses,
             "collect_s": t1 - t0, "train_s": t2 - t1,
         }
-        if self.evaluate_every_update or self.config.keep_balance:
+        if self.evaluate_every_update or self.config.keep_balance or self.config.keep_best_margin is not None:
             t3 = time.perf_counter()
             evaluation = self.evaluate()
             balanced = self.balanced(evaluation)
-            if self.config.keep_balance:
+            if self.config.keep_balance or self.config.keep_best_margin is not None:
                 evaluation, balanced = self._keep_balance(evaluation, balanced)
             out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
         return out
@@ -468,28 +471,32 @@ class BatchedLearners:
         return is_balanced(theta.squeeze(-1), trials.get("mask"), trials.get(("next", "terminated")).squeeze(-1))
 
     def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor):
-        """``keep_balance``: a learner whose network balanced keeps it unless the update keeps it balanced.
+        """``keep_balance`` / ``keep_best_margin``: undo an update that made a learner's noise-free trial worse.
 
-        An update that loses the balance is undone for that learner (its
-        weights and Adam moments go back to its last balanced network, whose
-        noise-free trial is reported); an update that keeps it is accepted.
+        Each learner's networks are scored by their noise-free trial: a balanced
+        one above any other, then by return. With ``keep_balance``, an update
+        that loses a learner's balance is undone; with ``keep_best_margin`` m,
+        one whose score falls more than m below the learner's best. Undone means
+        its weights and Adam moments go back to its best network (kept as a
+        copy), whose noise-free trial is reported for that update.
         """
         if self._kept is None:
             self._kept = [None] * self.n
         evaluation = evaluation.clone()
         balanced = balanced.clone()
+        reward = evaluation.get(("next", "reward")).squeeze(-1)
+        score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * balanced.to(reward.dtype)
+        margin = self.config.keep_best_margin
         state = self.optimizer.state
         named = [(key, p) for key, p in self.params.items(True, True) if isinstance(p, torch.nn.Parameter)]
         for k in range(self.n):
-            if balanced[k]:
-                moments = {
-                    (key, name): v[k].clone()
-                    for key, p in named for name, v in state.get(p, {}).items() if torch.is_tensor(v) and v.dim()
-                }
-                self._kept[k] = {"params": self.params[k].detach().clone(), "moments": moments,
-                                 "trial": evaluation[k].clone()}
-            elif self._kept[k] is not None:
-                kept = self._kept[k]
+            kept = self._kept[k]
+            best = kept["score"] if kept is not None else -float("inf")
+            worse = kept is not None and (
+                (self.config.keep_balance and kept["balanced"] and not balanced[k])
+                or (margin is not None and float(score[k]) < best - margin)
+            )
+            if worse:
                 with torch.no_grad():
                     self.params[k].update_(kept["params"])
                     for key, p in named:
@@ -497,7 +504,14 @@ class BatchedLearners:
                             if (key, name) in kept["moments"]:
                                 state[p][name][k].copy_(kept["moments"][(key, name)])
                 evaluation[k] = kept["trial"]
-                balanced[k] = True
+                balanced[k] = kept["balanced"]
+            elif float(score[k]) >= best or (self.config.keep_balance and balanced[k] and margin is None):
+                moments = {
+                    (key, name): v[k].clone()
+                    for key, p in named for name, v in state.get(p, {}).items() if torch.is_tensor(v) and v.dim()
+                }
+                self._kept[k] = {"params": self.params[k].detach().clone(), "moments": moments,
+                                 "trial": evaluation[k].clone(), "score": float(score[k]), "balanced": bool(balanced[k])}
         return evaluation, balanced
 
     @torch.no_grad()

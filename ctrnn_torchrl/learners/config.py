@@ -23,8 +23,8 @@ _RULES = {
     "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
     "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
-    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "latest_gate": ("choice", ("td", "population")),
-    "population_phi": ("float", 0, False), "keep_balance": ("bool",),
+    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "latest_gate": ("choice", ("td", "population", "critic_only")),
+    "population_phi": ("float", 0, False), "keep_balance": ("bool",), "keep_best_margin": ("opt", ("float", 0, True)),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
     "reward_power": ("float", 0, False), "full_observation": ("bool",), "angle_mapping": ("choice", ("linear", "wrapped")), "max_steps": ("int", 1),
     "integrator": ("choice", ("rk4", "euler")),
@@ -159,6 +159,7 @@ class LearnerConfig:
     latest_gate: str = "td"
     population_phi: float = 3.0
     keep_balance: bool = False
+    keep_best_margin: float | None = None
     trials_per_update: int = 1
     capacity: int = 2000
     failure_penalty_steps: int = 5
@@ -179,6 +180,8 @@ class LearnerConfig:
             raise ValueError(
                 f"tau_feedback goes with a one-value tau, got tau_feedback={self.tau_feedback}, tau={list(self.tau)}."
             )
+        if self.latest_gate != "td" and not self.train_latest:
+            raise ValueError(f"latest_gate={self.latest_gate!r} grades the trials just collected: it needs train_latest=True.")
         if self.latest_gate == "population" and not (self.train_latest and self.trials_per_update > 1):
             raise ValueError("latest_gate='population' grades the trials just collected against each other: it needs "
                              f"train_latest=True and trials_per_update > 1, got {self.train_latest}, "
