@@ -1,4 +1,4 @@
-"""The success test (SPEC §3) and the analysis numbers of metrics.json (SPEC §4)."""
+"""The success tests (docs/readings.md, "Success") and the analysis numbers of metrics.json ("What a run writes")."""
 import math
 
 import pytest

@@ -39,7 +39,7 @@ def is_hold(
     threshold: float = 0.9,
     max_steps: int = 120,
 ) -> torch.Tensor:
-    """SPEC §3's hold: a full-length trial without over-rotation whose last ``last`` rewards exceed ``threshold``.
+    """The paper's hold (``docs/readings.md``, "Success"): a full-length trial without over-rotation whose last ``last`` rewards exceed ``threshold``.
 
     Args:
         reward, mask, terminated: ``[..., T]``.

@@ -1,4 +1,4 @@
-"""What a run writes (SPEC §4): per-learner records, ``metrics.json``, the figures, ``summary.md``."""
+"""What a run writes (``docs/readings.md``, "What a run writes"): per-learner records, ``metrics.json``, the figures, ``summary.md``."""
 from __future__ import annotations
 
 import dataclasses

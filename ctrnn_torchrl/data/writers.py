@@ -57,7 +57,7 @@ class RewardThresholdWriter(Writer):
 
     Keyword Args:
         window (int, optional): if given, the best is taken over the last
-            ``window`` trials offered instead of all of them (SPEC: a
+            ``window`` trials offered instead of all of them (``docs/readings.md``: a
             best-of-last-100 bar keeps the database growing). Defaults to
             ``None`` (the paper's all-time best).
         max_steps (int, optional): the length the stored trials are padded to.

@@ -1,4 +1,4 @@
-"""The settings of one learner, and the named presets (SPEC §2 readings)."""
+"""The settings of one learner, and the named presets (the readings of ``docs/readings.md``)."""
 from __future__ import annotations
 
 import dataclasses
@@ -76,7 +76,7 @@ def _check(name: str, value) -> None:
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """Every knob of the swing-up learner; the paper leaves most unstated (SPEC §2).
+    """Every knob of the swing-up learner; the paper leaves most unstated (``docs/readings.md``).
 
     Network (Sec. 2.2, 3): ``hidden_size``, ``context_size``, ``tau``, ``psi``,
     ``learn_tau``; ``tau_feedback`` gives the value and action output units

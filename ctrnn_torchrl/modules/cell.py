@@ -53,7 +53,7 @@ class CTRNNCell(nn.Module):
         learn_tau: if ``True``, ``tau`` is learnt (the self-determined tau of
             the paper's Sec. 5) as ``tau = dt + exp(log_tau_excess)``, which keeps
             it above ``dt`` so that Eq. 10 stays a stable leak; it must start above ``dt``.
-        psi: output gain ``psi`` of Eq. 9. Default 10 (SPEC: >= 6 is needed for
+        psi: output gain ``psi`` of Eq. 9. Default 10 (docs/readings.md: >= 6 is needed for
             the outputs to span their range).
         dt: integration step of Eq. 10 (paper: 1).
         feedback: indices of the output units fed back as inputs (default none).

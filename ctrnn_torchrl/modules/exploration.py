@@ -1,4 +1,7 @@
-"""Exploration noise on the action output: one Ornstein-Uhlenbeck sequence per trial (SPEC §2)."""
+"""Exploration noise on the action output: one Ornstein-Uhlenbeck sequence per trial.
+
+See docs/readings.md, "What it leaves open, and our readings" (exploration noise).
+"""
 from __future__ import annotations
 
 import math
@@ -18,7 +21,7 @@ class TrialOUNoise(TensorDictModuleBase):
     """Adds a pre-drawn Ornstein-Uhlenbeck noise sequence to the action, indexed by the step count.
 
     The paper adds "a random noise signal" to the action output (Sec. 2.3)
-    without saying which; SPEC §2 found white noise at 20 Hz filtered out by the
+    without saying which; this project found white noise at 20 Hz filtered out by the
     pendulum and OU noise with a ~5-step correlation to work. Unlike TorchRL's
     ``OrnsteinUhlenbeckProcessModule`` (global RNG, per-frame annealing), the
     whole trial's noise is drawn at :meth:`resample` from one

@@ -13,7 +13,7 @@ class ActorCriticHead(TensorDictModuleBase):
 
     The paper's three output units are the predicted angle, the value ``V`` and
     the action ``U`` (Sec. 2.3, 3); ``U``'s activation in ``[0, 1]`` spans the
-    torque range, ``action = low + (high - low) * O_U`` (SPEC §2: ``4 O_U - 2``).
+    torque range, ``action = low + (high - low) * O_U`` (``docs/readings.md``, the action mapping: ``4 O_U - 2``).
 
     Args:
         prediction_index, value_index, action_index: the output units

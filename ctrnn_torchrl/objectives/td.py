@@ -29,7 +29,7 @@ def continuous_td_error(
 
     This is Eq. 5 with the paper's ``V(t - dt)`` read as the value being
     corrected (``V[t]`` here) and ``V(t)`` as its successor: read literally,
-    with the correction applied to the later value, Eq. 12 diverges (SPEC §2).
+    with the correction applied to the later value, Eq. 12 diverges (``docs/readings.md``, the time alignment of Eqs. 5, 12 and 13).
 
     Args:
         value: ``[..., T]`` values.
