@@ -81,6 +81,37 @@ def _train_fused(cell, td):
     return run
 
 
+def _floor(cell, td):
+    """The bare native scan kernels, forward and BPTT, on buffers allocated beforehand (no autograd, no dispatch)."""
+    from ctrnn_torchrl import _native
+
+    lib = _native.library()
+    x = td["observation"].reshape(1, BATCH, STEPS, 1).contiguous()
+    S, H, R = cell.state_size, cell.hidden_size, len(cell._rec_idx)
+    rate = (cell.dt / cell.tau).detach()
+    gain = rate * cell.psi
+    params = [t.detach().reshape(1, *t.shape).contiguous() for t in
+              (cell.w_in, cell.w_rec, cell.b_hidden, cell.w_out, cell.b_out, 1 - rate, gain, -0.5 * gain)]
+    dims = _native.int_array([1, BATCH, STEPS, 1, H, S, R])
+    u0 = torch.zeros(1, BATCH, S)
+    new = torch.empty
+    states, act = new(1, BATCH, STEPS, S), new(1, BATCH, STEPS, S)
+    saved = [new(1, BATCH, STEPS, R), new(1, BATCH, STEPS, H), new(1, BATCH, STEPS, S), new(1, BATCH, STEPS, S)]
+    g_act = torch.ones(1, BATCH, STEPS, S)
+    grads = [None, new(1, BATCH, S)] + [torch.empty_like(p) for p in params]
+    pp, gp = _native.ptr_array(params), _native.ptr_array(grads)
+    keep = (params, grads)  # the address arrays do not keep the tensors alive: the closure does
+
+    def run():
+        assert keep
+        lib.scan_forward_f32(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(x), _native.ptr(u0), None, None,
+                             pp, *map(_native.ptr, (states, act, *saved)))
+        lib.scan_backward_f32(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(x), None, None, pp,
+                              *map(_native.ptr, (act, *saved)), None, _native.ptr(g_act), gp)
+
+    return run
+
+
 def _best(runs: dict, calls: int, rounds: int) -> dict:
     """Best-of-``rounds`` seconds per call of each function, rounds interleaved."""
     for run in runs.values():
@@ -109,6 +140,11 @@ def main() -> None:
     train = _best({name: _train(m, k, trial_td) for name, (m, k) in modules.items()}, 5, args.rounds)
     fused = _best({"ctrnn": _train_fused(modules["ctrnn"][0].cell, trial_td), "gru": _train(*modules["gru"], trial_td)},
                   5, args.rounds)
+    fused_module = CTRNNModule(cell=modules["ctrnn"][0].cell, fused=True)
+    module = _best({"ctrnn": _train(fused_module, "ctrnn_output", trial_td), "gru": _train(*modules["gru"], trial_td)},
+                   5, args.rounds)
+    floor = _best({"ctrnn": _floor(modules["ctrnn"][0].cell, trial_td), "gru": _train(*modules["gru"], trial_td)},
+                  5, args.rounds)
     print(f"CTRNNModule(1, {HIDDEN}, 3, 3) vs GRUModule(1, {HIDDEN}); torch {torch.__version__}, "
           f"{args.threads} thread(s), best of {args.rounds} interleaved rounds")
     print(f"{'':44} {'CTRNN':>10} {'GRU':>10} {'ratio':>7} {'target':>7}")
@@ -116,11 +152,14 @@ def main() -> None:
         ("(a) step mode, batch 1 [us/call]", step, "us", 1e6, 1.0),
         (f"(b) recurrent fwd+bwd, {BATCH} x {STEPS} [ms/call]", train, "ms", 1e3, 2.0),
         ("(c) as (b), the loss's fused BPTT [ms/call]", fused, "ms", 1e3, 2.0),
+        ("(d) as (b), CTRNNModule(fused=True) [ms/call]", module, "ms", 1e3, 2.0),
+        ("floor: the bare scan kernels [ms/call]", floor, "ms", 1e3, None),
     ):
         ratio = best["ctrnn"] / best["gru"]
-        print(f"{label:44} {best['ctrnn'] * scale:>10.1f} {best['gru'] * scale:>10.1f} {ratio:>7.2f} "
-              f"{'<= ' + str(target):>7}")
-    print("ratio = CTRNN / GRU")
+        print(f"{label:44} {best['ctrnn'] * scale:>10.2f} {best['gru'] * scale:>10.1f} {ratio:>7.2f} "
+              f"{'<= ' + str(target) if target else '':>7}")
+    print(f"ratio = CTRNN / GRU; ours / floor: (c) {fused['ctrnn'] / floor['ctrnn']:.2f}, "
+          f"(d) {module['ctrnn'] / floor['ctrnn']:.2f} (goal <= 1.5)")
 
 
 if __name__ == "__main__":
