@@ -29,7 +29,7 @@ import torch
 
 from ctrnn_torchrl import _native
 from ctrnn_torchrl.learners import PRESETS, BatchedLearners
-from ctrnn_torchrl.learners.rollout import cell_weights, native_rollout
+from ctrnn_torchrl.envs.native import cell_weights, native_rollout
 from ctrnn_torchrl.objectives.native_train import native_train_epochs
 
 

@@ -5,7 +5,7 @@ import torch
 from ctrnn_torchrl import _native
 from ctrnn_torchrl.envs import make_swingup_env
 from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
-from ctrnn_torchrl.learners.rollout import native_rollout, swingup_kernel_env
+from ctrnn_torchrl.envs.native import native_rollout, swingup_kernel_env
 
 pytestmark = pytest.mark.skipif(not _native.available(), reason="the native kernels are not built")
 

@@ -89,7 +89,7 @@ def test_learners_in_simd_lanes_compute_what_they_compute_one_by_one():
     import copy
 
     from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
-    from ctrnn_torchrl.learners.rollout import cell_weights
+    from ctrnn_torchrl.envs.native import cell_weights
     from ctrnn_torchrl.objectives.native_train import native_train_epochs
 
     learners = BatchedLearners(list(range(18)), LearnerConfig(epochs=2, train_trials=4, trials_per_update=2,

@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 
 from ..envs import make_swingup_env
+from ..envs.native import policy_rollout
 from .metrics import (
     BALANCE_STEPS, BALANCE_TOLERANCE_DEG, ROBUST_LAST, ROBUST_STEPS, is_balanced, pearson, trial_mask,
 )
@@ -65,7 +66,7 @@ def swingup_rollout(policy: TensorDictSequential, steps: int, **env_kwargs) -> T
     env = make_swingup_env(max_steps=steps, **{**_env_kwargs(policy), **env_kwargs})
     env.append_transform(policy[0].make_tensordict_primer())
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        return env.rollout(steps, policy)
+        return policy_rollout(env, policy, steps)  # env.rollout's trial, in one native call where it can
 
 
 def _scores(rollout: TensorDictBase, steps: int) -> dict:

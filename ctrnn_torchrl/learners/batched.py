@@ -22,7 +22,7 @@ from ..objectives import CTRNNActorCriticLoss
 from ..modules.fused import discounted_reverse_cumsum
 from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
-from .rollout import cell_weights, native_rollout, swingup_kernel_env
+from ..envs.native import cell_weights, native_rollout, swingup_kernel_env
 
 __all__ = ["BatchedLearners"]
 
@@ -73,7 +73,7 @@ class BatchedLearners:
             with the batch shape ``(n, K)`` instead. Default: :func:`~ctrnn_torchrl.envs.make_swingup_env`
             with the config's observation, trial length and integrator.
         native: run each rollout of the swing-up env as one call of the native
-            kernels (:mod:`ctrnn_torchrl.learners.rollout`) and BPTT in them
+            kernels (:mod:`ctrnn_torchrl.envs.native`) and BPTT in them
             (default ``True`` where they are built and the env is one they
             reproduce; ``False`` runs ``env.rollout`` and the torch BPTT). The
             native paths compute each learner alone, so a learner's numbers do

@@ -1,7 +1,7 @@
 """A whole rollout of the CTRNN policy on the swing-up pendulum in one native call.
 
 :meth:`BatchedLearners.collect <ctrnn_torchrl.learners.BatchedLearners.collect>`
-runs ``env.rollout(max_steps, policy, break_when_any_done=False)``: per control
+would run ``env.rollout(max_steps, policy, break_when_any_done=False)``: per control
 step, TorchRL's step machinery, six transforms, the module, the head, the
 noise and the env's integrator, about 1 ms of dispatch for a few microseconds
 of arithmetic. Where the env is :func:`~ctrnn_torchrl.envs.make_swingup_env`'s
@@ -9,7 +9,9 @@ composition (plus the module's primer) and the native kernels are built, the
 same rollout runs as one C loop (:mod:`ctrnn_torchrl._native`) and this module
 assembles the tensordict ``env.rollout`` would return: the same keys, shapes
 and dtypes, the same values to float rounding (``tests/test_fast_rollout.py``),
-a pendulum reset and run on after an over-rotation as the rollout does.
+a pendulum reset and run on after an over-rotation as the rollout does. The
+network is any module with the :class:`~ctrnn_torchrl.modules.CTRNNCell`
+attributes (the env floor does not import the modules).
 """
 from __future__ import annotations
 
@@ -18,11 +20,10 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TensorDictPrimer, TransformedEnv
 
 from .. import _native
-from ..envs import SwingUpPendulumEnv
-from ..envs.pendulum import OVER_ROTATION
-from ..envs.transforms import _MAPPINGS, AngleOnlyObservation
+from .pendulum import OVER_ROTATION, SwingUpPendulumEnv
+from .transforms import _MAPPINGS, AngleOnlyObservation
 
-__all__ = ["swingup_kernel_env", "native_rollout", "cell_weights"]
+__all__ = ["swingup_kernel_env", "native_rollout", "cell_weights", "policy_rollout"]
 
 _MAPPING_CODE = {_MAPPINGS["linear"]: 0, _MAPPINGS["wrapped"]: 1}
 
@@ -200,3 +201,41 @@ def native_rollout(
     td = TensorDict(root, batch_size=out_batch)
     td.set("next", TensorDict(nxt, batch_size=out_batch))
     return td
+
+
+def policy_rollout(env, policy, steps: int, *, break_when_any_done: bool = True):
+    """``env.rollout(steps, policy)`` for one noise-free CTRNN policy, natively where the env allows it.
+
+    ``policy`` is ``TensorDictSequential(CTRNNModule, ActorCriticHead)`` (as
+    :func:`~ctrnn_torchrl.modules.load_policy` returns) and ``env`` an unbatched
+    :func:`~ctrnn_torchrl.envs.make_swingup_env` with the module's primer. Like
+    ``env.rollout``, it stops after the first done step unless
+    ``break_when_any_done=False``. Falls back to ``env.rollout`` where the native
+    kernels or the env do not allow the fast path.
+    """
+    spec = swingup_kernel_env(env) if _native.available() else None
+    module, head = policy[0], policy[1]
+    cell = getattr(module, "cell", None)
+    if spec is None or spec["batch_size"] != () or cell is None or len(policy) != 2:
+        return env.rollout(steps, policy, break_when_any_done=break_when_any_done)
+    spec = {**spec, "batch_size": (1,)}
+    with torch.no_grad():
+        rate = cell.dt / cell.tau
+        gain = rate * cell.psi
+        weights = [t.detach().to(torch.float32).reshape(1, *t.shape).contiguous() for t in
+                   (cell.w_in, cell.w_rec, cell.b_hidden, cell.w_out, cell.b_out, 1.0 - rate, gain, -0.5 * gain)]
+    indices = head.indices
+    value_key = next(k for k in indices if k not in (head.action_key,) and "value" in str(k))
+    prediction = [k for k in indices if k not in (head.action_key, value_key)]
+    keys = {"observation": module.in_keys[0], "state": module.in_keys[1], "output": module.out_keys[0],
+            "context": module.out_keys[1] if len(module.out_keys) == 3 else None,
+            "prediction": prediction[0] if prediction else None, "value": value_key, "action": head.action_key}
+    out = native_rollout(spec, cell, steps, torch.zeros(1, 1), weights, value_index=indices[value_key][0],
+                         action_index=indices[head.action_key][0],
+                         prediction_index=indices[prediction[0]][0] if prediction else None,
+                         action_low=head.low, action_high=head.high, keys=keys)[0]
+    if break_when_any_done:
+        done = out.get(("next", "done")).squeeze(-1)
+        if bool(done.any()):
+            out = out[: int(done.nonzero()[0, 0]) + 1]
+    return out
