@@ -25,7 +25,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torchrl.record.loggers import get_logger
@@ -308,10 +308,14 @@ class SwingUpRun:
             return True
         return until_hold and all(r.success for r in self.records)
 
-    def run(self, max_trials: int, *, until_balanced: bool = False, until_hold: bool = False) -> None:
+    def run(self, max_trials: int, *, until_balanced: bool = False, until_hold: bool = False,
+            on_update: Callable[[dict], None] | None = None) -> None:
         """Updates until ``max_trials`` trials per learner (or every learner balanced / held), checkpointing as it goes.
 
-        SIGINT and SIGTERM end the run at the next update boundary, after a checkpoint.
+        SIGINT and SIGTERM end the run at the next update boundary, after a checkpoint (handlers are
+        installed from the main thread only). ``on_update(result)``, if given, is called after each
+        update with :meth:`step`'s result, once the checkpoint (every ``checkpoint_every`` seconds and
+        after the last update) is written; ``result["saved"]`` says whether it holds this update.
         """
         if not isinstance(max_trials, int) or max_trials < 1:
             raise ValueError(f"max_trials must be a positive int, got {max_trials!r}.")
@@ -330,13 +334,20 @@ class SwingUpRun:
                 signal.signal(sig, stop)
             except ValueError:  # not the main thread
                 pass
+        saved = False
         try:
             while not self._stop and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
                 t0 = time.perf_counter()
                 before = self.learners.trial
+                saved = False
                 result = self.step()
-                if time.perf_counter() - self._last_save >= self.checkpoint_every:
+                if (time.perf_counter() - self._last_save >= self.checkpoint_every
+                        or self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold)):
                     self.save()
+                    saved = True
+                result["saved"] = saved
+                if on_update is not None:
+                    on_update(result)
                 if bar is not None:
                     bar.update(min(self.learners.trial, max_trials) - min(before, max_trials))
                     best = max(r.best_eval_return for r in self.records)
@@ -352,7 +363,8 @@ class SwingUpRun:
                     pass
             if bar is not None:
                 bar.close()
-            self.save()
+            if not saved:  # stopped or failed before the last update's checkpoint, or nothing to do
+                self.save()
 
     # ------------------------------------------------------------------ saving
     def save(self) -> None:
