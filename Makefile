@@ -22,7 +22,12 @@ $(STAMP): pyproject.toml
 reproduce: $(STAMP)
 	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 4800 --until-hold --out runs/reproduce
 
-test: $(STAMP)
+# the test suite also runs the Ray Tune sweep (tests/test_sweep.py): the optional extra `ray`
+$(VENV)/.installed-ray: $(STAMP)
+	$(PY) -m pip install -q -e ".[test,ray]"
+	touch $@
+
+test: $(VENV)/.installed-ray
 	$(PY) -m pytest tests
 
 clean:
