@@ -338,7 +338,7 @@ class RaySweep:
         if not ray.is_initialized():
             if address is None:
                 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-                ray.init(num_cpus=num_cpus, include_dashboard=False)
+                ray.init(address="local", num_cpus=num_cpus, include_dashboard=False)  # a new one, not a running one
             else:
                 ray.init(address=address)
             started = True
