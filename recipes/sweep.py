@@ -26,7 +26,7 @@ from pathlib import Path
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch
 from ctrnn_torchrl.learners.cli import add_arguments, parse_learners
-from ctrnn_torchrl.learners.run import LOGGERS
+from ctrnn_torchrl.learners.run import LOGGERS, check_logger
 from ctrnn_torchrl.learners.sweep import RaySweep, SweepError
 
 
@@ -44,7 +44,9 @@ def build(argv: list[str] | None = None):
                         help="torch threads per trial, and the CPUs Tune reserves for it (default 1)")
     parser.add_argument("--max-failures", type=int, default=2,
                         help="restarts of a failed trial (a lost worker or node) from its checkpoint (default 2)")
-    parser.add_argument("--logger", choices=LOGGERS, default="csv", help="TorchRL logger backend (default csv)")
+    parser.add_argument("--logger", choices=LOGGERS, default="csv",
+                        help="TorchRL logger backend (default csv; the others need their package installed on every "
+                             "machine, wandb logs offline, mlflow one learner per setting only)")
     parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                         help="seconds between a trial's checkpoints (default 60; also at its end)")
     parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
@@ -63,7 +65,11 @@ def build(argv: list[str] | None = None):
         parser.error(f"--max-failures must be >= 0, got {args.max_failures}")
     if not args.checkpoint_every >= 0:
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    config, seeds, overrides, names, _ = parse_learners(parser, args)
+    config, seeds, overrides, names, settings = parse_learners(parser, args)
+    try:
+        check_logger(args.logger, len(seeds) // len(settings))  # the learners of one trial
+    except (ImportError, ValueError) as err:
+        parser.error(f"--logger {args.logger}: {err}")
     if importlib.util.find_spec("ray") is None:
         parser.error('Ray Tune is not installed: pip install -e ".[ray]" (or pip install "ray[tune]")')
     sweep = RaySweep(

@@ -141,6 +141,7 @@ def test_resuming_a_sweep_with_other_settings_is_refused_before_anything_changes
     (["--checkpoint-every", "-1"], "--checkpoint-every"),
     (["--sweep", "lr=0.1,0.2"], "may differ"),
     (["--seeds", "3-1"], "--seeds 3-1"),
+    (["--seeds", "0-1", "--logger", "mlflow"], "--logger mlflow"),
 ])
 def test_bad_input_is_an_argparse_error_before_any_folder_is_made(tmp_path, capsys, argv, flag):
     out = tmp_path / "never"

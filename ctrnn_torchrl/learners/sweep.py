@@ -48,7 +48,7 @@ import torch
 
 from ..analysis.report import LearnerRecord, write_summary
 from .config import LearnerConfig
-from .run import CheckpointError, RunMismatch, SwingUpRun, _crash_point, _differences, run_spec
+from .run import CheckpointError, RunMismatch, SwingUpRun, _crash_point, _differences, check_logger, run_spec
 
 __all__ = ["RaySweep", "SweepError", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT", "EXPERIMENT"]
 
@@ -256,6 +256,7 @@ class RaySweep:
         self.out = Path(out).absolute()
         self.config = config
         self.trials = plan_trials(seeds, overrides, names)
+        check_logger(logger, max(len(t.seeds) for t in self.trials))  # as each trial's SwingUpRun will
         self.spec = _jsonable(run_spec(seeds, names, config, overrides))
         self.budget = {"max_trials": max_trials, "until_balanced": bool(until_balanced), "until_hold": bool(until_hold)}
         self.run_options = {"logger": logger, "checkpoint_every": float(checkpoint_every),
