@@ -48,7 +48,7 @@ from torchrl.record.loggers import CSVLogger
 
 from ctrnn_torchrl.analysis.metrics import trial_mask
 from ctrnn_torchrl.envs import REWARD_RANGES, make_gym_env
-from ctrnn_torchrl.learners import PRESETS, BatchedLearners, LearnerConfig
+from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
 
 #: The published recurrent baseline on the same task (rl-baselines3-zoo, benchmark.md).
 ANCHOR = {
@@ -59,11 +59,15 @@ ANCHOR = {
     "source": "rl-baselines3-zoo benchmark.md",
 }
 
-#: Settings for Pendulum-v1 (200-step episodes): the library's defaults with the
-#: exploration decay fitted to a few hundred trials.
-# One trial per update (its Gymnasium envs are batched (num_envs,) only), schedules over its 300 trials.
-DEFAULT_CONFIG = PRESETS["default"].replace(max_steps=200, trials_per_update=1, sigma_decay_trials=300,
-                                            lr_decay_trials=1000)
+#: Settings for Pendulum-v1 (200-step episodes): the swing-up's V and U units without
+#: leak, noise decaying to 0.02 and the learning rate to 1e-3, with the schedules fitted
+#: to a few hundred trials; one trial per update (its Gymnasium envs are batched
+#: (num_envs,) only) and 30 epochs. The swing-up's balance tests (keep_balance) need
+#: its true angle, which a Gymnasium task does not give.
+DEFAULT_CONFIG = LearnerConfig(
+    max_steps=200, trials_per_update=1, tau_feedback=1.0, sigma_end=0.02, sigma_decay_trials=300,
+    lr_end=1e-3, lr_decay_trials=1000,
+)
 
 #: Gymnasium seeds of the noise-free evaluation starts (one start per seed, the same for every learner).
 EVAL_SEED = 1_000_000

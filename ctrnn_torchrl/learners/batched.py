@@ -138,6 +138,15 @@ class BatchedLearners:
             raise ValueError(f"the learners drive a one-dimensional action, the env's is of shape {tuple(spec.shape)}.")
         low, high = float(spec.space.low.min()), float(spec.space.high.max())
         self.action_range = (low, high)
+        needs_truth = [name for name, on in (("keep_balance", config.keep_balance),
+                                             ("keep_best_margin", config.keep_best_margin is not None),
+                                             ("evaluate_every_update", evaluate_every_update)) if on]
+        if needs_truth and ("truth", "theta") not in self.env.observation_spec.keys(True, True):
+            raise ValueError(
+                f"{', '.join(needs_truth)} test(s) the noise-free balance, which reads the true angle "
+                "('truth', 'theta'): the env has none (a swing-up env from make_swingup_env has it); "
+                "set keep_balance=False, keep_best_margin=None."
+            )
         # Output units: the predicted observation, then V, then U (Sec. 2.3); V and U are fed back.
         value_index, action_index = obs_size, obs_size + 1
         modules = []
