@@ -209,3 +209,15 @@ def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
     for key, value in batched.params.items(True, True):
         assert torch.equal(value[1], alone.params.get(key)[0]), key
     assert torch.equal(batched.evaluate()[1].get("action"), alone.evaluate()[0].get("action"))
+
+
+@pytest.mark.parametrize("change", [{"keep_balance": True}, {"keep_best_margin": 1.0}])
+def test_the_balance_tests_need_an_env_with_the_true_angle(change):
+    from ctrnn_torchrl.envs import make_gym_env
+
+    def factory(batch):
+        return make_gym_env("Pendulum-v1", batch, hide=[2], seeds=0)
+
+    with pytest.raises(ValueError, match=rf"{next(iter(change))}.*\('truth', 'theta'\)"):
+        BatchedLearners([0], LearnerConfig(max_steps=200, **change), env_factory=factory)
+    BatchedLearners([0], LearnerConfig(max_steps=200), env_factory=factory)  # without them it runs
