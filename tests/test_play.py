@@ -158,3 +158,18 @@ def test_a_run_with_gifs_writes_each_learners_swingup_gif(tmp_path):
     run.finish()
     with Image.open(tmp_path / "swingup.gif") as im:
         assert im.n_frames == 200  # 20 s at 10 frames a second
+
+
+@pytest.mark.parametrize("mapping", ["linear", "wrapped"])
+def test_a_saved_policy_runs_in_the_env_it_learnt_in(tmp_path, mapping):
+    """The file's config sets the angle's map: the rollout of the loaded policy is the learner's own evaluation."""
+    from dataclasses import asdict
+
+    from ctrnn_torchrl.analysis.animation import swingup_rollout
+
+    learners = BatchedLearners([0], LearnerConfig(epochs=1, angle_mapping=mapping))
+    learners.run_trial()
+    own = learners.evaluate()["next", "reward"].sum()
+    save_policy(learners.policy_of(0), tmp_path / "p.pt", metadata={"config": asdict(learners.config)})
+    replay = swingup_rollout(load_policy(tmp_path / "p.pt"), 120)
+    assert torch.allclose(replay["next", "reward"].sum(), own, atol=1e-5), (mapping, float(own))

@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 
-from ..envs import make_swingup_env
+from ..envs import make_swingup_env, swingup_env_kwargs
 from ..envs.native import policy_rollout
 from .metrics import (
     BALANCE_STEPS, BALANCE_TOLERANCE_DEG, ROBUST_LAST, ROBUST_STEPS, is_balanced, pearson, trial_mask,
@@ -35,11 +35,11 @@ TRIAL_STEPS = 120
 
 
 def _env_kwargs(policy: TensorDictSequential) -> dict:
-    """The env a policy was trained in, as far as its file tells: the observation and the integrator."""
-    config = dict(getattr(policy, "metadata", {}) or {}).get("config") or {}
+    """The env a policy was trained in, as far as its file tells: the observation (which, and its map) and the integrator."""
+    config = dict(dict(getattr(policy, "metadata", {}) or {}).get("config") or {})
     module = policy[0]
-    full = config.get("full_observation", getattr(getattr(module, "cell", None), "input_size", 1) == 2)
-    return {"full_observation": bool(full), "integrator": config.get("integrator", "rk4")}
+    config.setdefault("full_observation", getattr(getattr(module, "cell", None), "input_size", 1) == 2)
+    return swingup_env_kwargs(config)
 
 
 def swingup_rollout(policy: TensorDictSequential, steps: int, **env_kwargs) -> TensorDictBase:
@@ -47,8 +47,9 @@ def swingup_rollout(policy: TensorDictSequential, steps: int, **env_kwargs) -> T
 
     The env is :func:`~ctrnn_torchrl.envs.make_swingup_env` with ``max_steps=steps``
     and the policy module's primer; its observation (angle only, or with the
-    speed for a ``full_observation`` policy) and integrator follow the policy
-    file's ``config`` metadata unless ``env_kwargs`` say otherwise.
+    speed for a ``full_observation`` policy; the angle's map) and integrator
+    follow the policy file's ``config`` metadata
+    (:func:`~ctrnn_torchrl.envs.swingup_env_kwargs`) unless ``env_kwargs`` say otherwise.
 
     Args:
         policy: ``TensorDictSequential(CTRNNModule, ActorCriticHead)``, as

@@ -314,6 +314,24 @@ class SwingUpPendulumEnv(EnvBase):
         """Eq. 14 and the start state are deterministic: there is nothing to seed."""
 
 
+def swingup_env_kwargs(config) -> dict:
+    """The :func:`make_swingup_env` arguments that a learner's settings fix: the observation and the integrator.
+
+    ``config`` is a ``LearnerConfig``, its dict, or the ``metadata["config"]`` of
+    a loaded policy (what a run's ``policy.pt`` holds); missing entries take
+    :func:`make_swingup_env`'s defaults. A saved controller must run in the env
+    it learnt in: a policy trained on the wrapped angle sees another input in
+    the linear one.
+
+    Examples:
+        >>> swingup_env_kwargs({"angle_mapping": "wrapped", "full_observation": False})
+        {'full_observation': False, 'mapping': 'wrapped', 'integrator': 'rk4'}
+    """
+    get = config.get if isinstance(config, dict) else lambda name, default: getattr(config, name, default)
+    return {"full_observation": bool(get("full_observation", False)), "mapping": get("angle_mapping", "linear"),
+            "integrator": get("integrator", "rk4")}
+
+
 def make_swingup_env(
     batch_size: int | Sequence[int] | None = None,
     *,

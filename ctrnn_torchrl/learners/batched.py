@@ -16,7 +16,7 @@ from torchrl.envs import EnvBase
 from .. import _native
 from ..analysis.metrics import is_balanced, is_hold, trial_mask
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
-from ..envs import make_swingup_env
+from ..envs import make_swingup_env, swingup_env_kwargs
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
 from ..modules.fused import discounted_reverse_cumsum
@@ -124,8 +124,7 @@ class BatchedLearners:
         self._default_env = env_factory is None
         if env_factory is None:
             env_factory = functools.partial(
-                make_swingup_env, full_observation=config.full_observation, max_steps=config.max_steps,
-                integrator=config.integrator, mapping=config.angle_mapping,
+                make_swingup_env, max_steps=config.max_steps, **swingup_env_kwargs(config),
             )
         self._env_factory = env_factory
         batch = (n,) if self.trials_per_update == 1 else (n, self.trials_per_update)
@@ -550,9 +549,7 @@ class BatchedLearners:
         """The env of ``N`` pendulums, one per learner, for :meth:`evaluate` (built once per length)."""
         if steps not in self._eval_envs:
             if self._default_env:
-                env = make_swingup_env(self.n, full_observation=self.config.full_observation, max_steps=steps,
-                                       mapping=self.config.angle_mapping,
-                                       integrator=self.config.integrator)
+                env = make_swingup_env(self.n, max_steps=steps, **swingup_env_kwargs(self.config))
             elif steps == self.config.max_steps:
                 env = self._env_factory(self.n)
             else:

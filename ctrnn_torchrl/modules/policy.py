@@ -58,7 +58,10 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
 
     It reads ``"observation"`` and the recurrent state and writes
     ``"action"`` (and ``"state_value"``, the context, ...). An env it runs in
-    needs the module's primer, as for any recurrent TorchRL module:
+    needs the module's primer, as for any recurrent TorchRL module, and the
+    observation the policy learnt on: a run's files hold the learner's config
+    in ``metadata["config"]``, and ``make_swingup_env(**swingup_env_kwargs(
+    policy.metadata["config"]))`` builds that env (``ctrnn_torchrl.envs``).
 
     Examples:
         >>> import tempfile, os
