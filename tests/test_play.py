@@ -169,7 +169,9 @@ def test_a_saved_policy_runs_in_the_env_it_learnt_in(tmp_path, mapping):
 
     learners = BatchedLearners([0], LearnerConfig(epochs=1, angle_mapping=mapping))
     learners.run_trial()
-    own = learners.evaluate()["next", "reward"].sum()
+    own = learners.evaluate()["next", "truth", "theta"][0]
     save_policy(learners.policy_of(0), tmp_path / "p.pt", metadata={"config": asdict(learners.config)})
-    replay = swingup_rollout(load_policy(tmp_path / "p.pt"), 120)
-    assert torch.allclose(replay["next", "reward"].sum(), own, atol=1e-5), (mapping, float(own))
+    replay = swingup_rollout(load_policy(tmp_path / "p.pt"), 120)["next", "truth", "theta"]
+    other = swingup_rollout(load_policy(tmp_path / "p.pt"), 120, mapping={"linear": "wrapped", "wrapped": "linear"}[mapping])
+    assert torch.allclose(replay, own, atol=1e-6), mapping
+    assert (other["next", "truth", "theta"] - own).abs().max() > 1e-3  # the other map is another trial
