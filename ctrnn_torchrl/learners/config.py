@@ -224,12 +224,20 @@ _PRESETS: dict[str, LearnerConfig] = {
         train_on="recent",
         train_trials=64,
     ),
-    # The best settings found (README, "Results"): 16 trials per update, the
-    # value and action units without leak (tau 1; the paper has 5 for every
-    # output and context unit), noise decaying to 0.02 and the learning rate
-    # to 1e-3 over 800 and 1000 updates.
+    # The best setting of the search (docs/results.md, docs/readings.md "The default preset"):
+    # 8 trials per update and 200 Adam epochs on the database, an update undone
+    # when it loses a noise-free balance (keep_balance), the angle observed
+    # wrapped (upright is one input, 0.5, whichever way the pendulum swung up),
+    # OU noise of correlation time 3 steps;
+    # the value and action units without leak (tau 1; the paper has 5 for every
+    # output and context unit), noise decaying to 0.02 and the learning rate to
+    # 1e-3 over 12,800 and 16,000 trials.
     "default": LearnerConfig(
-        trials_per_update=16,
+        trials_per_update=8,
+        epochs=200,
+        keep_balance=True,
+        angle_mapping="wrapped",
+        noise_correlation=3.0,
         tau_feedback=1.0,
         sigma_end=0.02,
         sigma_decay_trials=12_800,
