@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 reproduce: $(STAMP)
-	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 4800 --until-hold --out runs/reproduce
+	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 6400 --until-balanced --out runs/reproduce
 
 # the test suite also runs the Ray Tune sweep (tests/test_sweep.py): the optional extra `ray`
 $(VENV)/.installed-ray: $(STAMP)
@@ -28,7 +28,7 @@ $(VENV)/.installed-ray: $(STAMP)
 	touch $@
 
 test: $(VENV)/.installed-ray
-	$(PY) -m pytest tests
+	$(PY) -m pytest
 
 clean:
 	rm -rf $(VENV) runs
