@@ -108,14 +108,28 @@ class LearnerConfig:
     reported number stay on the paper's reward. Upright (r = 1) keeps its
     value and a pendulum hovering 25 degrees off (r = 0.91) loses more.
 
+    The search's fields (each a deviation from the paper; ``docs/results.md``
+    has what each gave): ``keep_balance`` undoes an update after which the
+    network, run noise-free, no longer balances (``keep_best_margin``: one
+    that lowers its noise-free return by more than the margin);
+    ``angle_mapping`` observes the angle ``"linear"`` (the paper's reading)
+    or ``"wrapped"``; ``noise_correlation`` is the OU noise's correlation time
+    in control steps; ``sigma_after_hold`` sets the noise once a trial has
+    held, ``sigma_spread`` spreads an update's K trials over geometrically
+    spaced stds; ``sde_noise`` (state-dependent) and ``param_noise``
+    (``param_noise_scope``: on the action unit's, the output units' or all
+    weights) replace or add to the action noise; ``latest_gate`` and
+    ``population_phi`` grade the trials just collected (``train_latest``);
+    ``gate_lambda`` and ``gate_normalize`` shape Eq. 13's gate.
+
     The config is frozen and checks every field (type and range) when it is
     made: ``config.replace(phi=20.0)`` (or :func:`dataclasses.replace`) makes
     a changed, checked copy, and the :data:`PRESETS` cannot be changed in place.
 
     Examples:
         >>> cfg = PRESETS["default"].replace(phi=20.0)
-        >>> cfg.phi, PRESETS["default"].phi
-        (20.0, 50.0)
+        >>> cfg.phi, PRESETS["default"].phi, PRESETS["default"].trials_per_update
+        (20.0, 50.0, 8)
         >>> LearnerConfig(epochs=2.5)
         Traceback (most recent call last):
         ...
