@@ -110,7 +110,7 @@ def _rollout_kernel_only(lib, spec, cell, weights, noise, config) -> None:
         a, b, h, inertia, max_torque = spec["params"]
         envp = torch.tensor([a, b, h, inertia, max_torque, 0.0, -2.0, 2.0, 2 * torch.pi], dtype=torch.float64)
         noise_c = noise.reshape(n, k, -1).contiguous()
-        cache[key] = (dims, envp, _native.ptr_array(weights), noise_c, outs, _native.ptr_array(outs))
+        cache[key] = (dims, envp, _native.ptr_array([*weights, None]), noise_c, outs, _native.ptr_array(outs))  # no SDE weights
     dims, envp, wptr, noise_c, outs, optr = cache[key]
     lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), wptr, _native.ptr(noise_c), optr)
 
