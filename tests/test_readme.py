@@ -1,29 +1,37 @@
-"""The README's example for using the CTRNN on one's own task runs as written."""
+"""Every ```python block of the README runs as written (from the repository's root, as a user would)."""
+import os
 import re
 from pathlib import Path
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-SECTION = "## Using the CTRNN on your own task"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
-def readme_example() -> str:
-    """The first ```python block of the README section :data:`SECTION` (up to the next ``## `` heading)."""
+def python_blocks() -> list[str]:
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.DOTALL)
+    assert blocks, "README.md has no ```python block"
+    return blocks
+
+
+def test_the_readme_has_no_unfilled_placeholder():
     text = README.read_text()
-    start = text.find(f"\n{SECTION}\n")
-    assert start >= 0, f"README.md has no section {SECTION!r}"
-    section = re.split(r"\n## ", text[start + len(SECTION) + 1 :], maxsplit=1)[0]
-    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.DOTALL)
-    assert blocks, f"the README section {SECTION!r} has no ```python block"
-    return blocks[0]
+    assert "{{" not in text and "}}" not in text, re.findall(r"\{\{\w+\}\}", text)
 
 
-def test_readme_example_trains_a_policy():
-    namespace = {"__name__": "readme_example"}
-    exec(compile(readme_example(), f"{README}:{SECTION}", "exec"), namespace)
-    learners = namespace["learners"]
-    assert learners.trial > 0  # it trained
-    assert namespace["episode"]["action"].shape[:2] == (learners.n, learners.config.max_steps)
+@pytest.mark.parametrize("index", range(len(python_blocks())))
+def test_a_readme_python_block_runs(index, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)  # the README's paths are relative to the checkout
+    namespace = {"__name__": f"readme_block_{index}"}
+    exec(compile(python_blocks()[index], f"{README}:block{index}", "exec"), namespace)
+    printed = capsys.readouterr().out
+    assert printed.strip(), "each README example prints what it shows"
+    # A printed number that the README shows in a trailing comment is what the block prints.
+    for line in python_blocks()[index].splitlines():
+        shown = re.search(r"print\(.*\)\s*#\s*(-?\d+\.\d+)\s*$", line)
+        if shown:
+            assert shown.group(1) in printed, (line, printed)
