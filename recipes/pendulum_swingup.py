@@ -30,8 +30,8 @@ from pathlib import Path
 import torch
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch, SwingUpRun
-from ctrnn_torchrl.learners.cli import add_arguments, parse_learners
-from ctrnn_torchrl.learners.run import LOGGERS, check_logger
+from ctrnn_torchrl.learners.cli import add_arguments, add_output_arguments, check_output_arguments, parse_learners
+from ctrnn_torchrl.learners.run import check_logger
 
 
 def build(argv: list[str] | None = None):
@@ -39,20 +39,13 @@ def build(argv: list[str] | None = None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("runs/swingup"), help="output folder (resumed if it holds a run)")
-    parser.add_argument("--logger", choices=LOGGERS, default="csv",
-                        help="TorchRL logger backend (default csv; the others need their package installed, wandb "
-                             "logs offline, mlflow one learner only)")
-    parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
-                        help="seconds between checkpoints (default 60; also at the end and on Ctrl-C)")
-    parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
-    parser.add_argument("--no-figures", action="store_true", help="do not draw the paper's figures per learner")
+    add_output_arguments(parser)
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default 1: the ops are tiny, more threads only contend)")
     args = parser.parse_args(argv)
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
-    if not args.checkpoint_every >= 0:
-        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    check_output_arguments(parser, args)
     config, seeds, overrides, names, _ = parse_learners(parser, args)
     try:
         check_logger(args.logger, len(seeds))

@@ -25,8 +25,8 @@ import sys
 from pathlib import Path
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch
-from ctrnn_torchrl.learners.cli import add_arguments, parse_learners
-from ctrnn_torchrl.learners.run import LOGGERS, check_logger
+from ctrnn_torchrl.learners.cli import add_arguments, add_output_arguments, check_output_arguments, parse_learners
+from ctrnn_torchrl.learners.run import check_logger
 from ctrnn_torchrl.learners.sweep import RaySweep, SweepError
 
 
@@ -44,13 +44,7 @@ def build(argv: list[str] | None = None):
                         help="torch threads per trial, and the CPUs Tune reserves for it (default 1)")
     parser.add_argument("--max-failures", type=int, default=2,
                         help="restarts of a failed trial (a lost worker or node) from its checkpoint (default 2)")
-    parser.add_argument("--logger", choices=LOGGERS, default="csv",
-                        help="TorchRL logger backend (default csv; the others need their package installed on every "
-                             "machine, wandb logs offline, mlflow one learner per setting only)")
-    parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
-                        help="seconds between a trial's checkpoints (default 60; also at its end)")
-    parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
-    parser.add_argument("--no-figures", action="store_true", help="do not draw the paper's figures per learner")
+    add_output_arguments(parser)
     args = parser.parse_args(argv)
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
@@ -63,8 +57,7 @@ def build(argv: list[str] | None = None):
         parser.error("--address: empty (HOST:PORT, or auto)")
     if args.max_failures < 0:
         parser.error(f"--max-failures must be >= 0, got {args.max_failures}")
-    if not args.checkpoint_every >= 0:
-        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    check_output_arguments(parser, args)
     config, seeds, overrides, names, settings = parse_learners(parser, args)
     try:
         check_logger(args.logger, len(seeds) // len(settings))  # the learners of one trial

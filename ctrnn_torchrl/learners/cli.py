@@ -94,6 +94,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"grid over per-learner settings {PER_LEARNER}, crossed with the seeds")
 
 
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of what a run writes: ``--logger``, ``--checkpoint-every``, ``--no-gif``, ``--no-figures``."""
+    from .run import LOGGERS
+
+    parser.add_argument("--logger", choices=LOGGERS, default="csv",
+                        help="TorchRL logger backend (default csv; the others need their package installed, on every "
+                             "machine of a cluster; wandb logs offline, mlflow takes one learner per run or setting)")
+    parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
+                        help="seconds between checkpoints (default 60; also at the end and on Ctrl-C)")
+    parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
+    parser.add_argument("--no-figures", action="store_true", help="do not draw the paper's figures per learner")
+
+
+def check_output_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Argparse errors (exit 2) for the flags of :func:`add_output_arguments`."""
+    if not args.checkpoint_every >= 0:
+        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+
+
 def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """``(config, learner_seeds, overrides, names, settings)`` from :func:`add_arguments`'s flags.
 
