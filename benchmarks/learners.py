@@ -1,6 +1,7 @@
 """Wall time per update of N learners run as one batch, against N = 1 and against the floor, measured in one run.
 
-    python benchmarks/learners.py [--updates 5] [--sizes 1 16] [--per-update 16] [--epochs 30] [--threads 1]
+    python benchmarks/learners.py [--updates 5] [--sizes 1 16] [--per-update K] [--epochs E] [--threads 1]
+    python benchmarks/learners.py --per-update 16 --epochs 30   # the setting of issue 13's targets
 
 Each size builds ``BatchedLearners(range(N))`` on the default preset with
 ``trials_per_update`` K, runs updates until every database holds its
@@ -119,7 +120,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=5)
     parser.add_argument("--sizes", type=int, nargs="*", default=[1, 16])
-    parser.add_argument("--per-update", type=int, default=16, help="trials_per_update K")
+    parser.add_argument("--per-update", type=int, default=None, help="trials_per_update K (default: the preset's)")
     parser.add_argument("--epochs", type=int, default=None, help="BPTT epochs per update (default: the preset's)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--no-build", action="store_true", help="skip timing the kernels' first build")
@@ -128,6 +129,7 @@ def main() -> None:
     if not _native.available():
         raise SystemExit("the native kernels are not built (no C compiler?): nothing to compare with a floor.")
     epochs = args.epochs or PRESETS["default"].epochs
+    args.per_update = args.per_update or PRESETS["default"].trials_per_update
     if not args.no_build:
         print(f"native kernels' first build (fresh cache, C compile + load): {build_time():.2f} s")
     print(f"K = {args.per_update} trials per update, {epochs} epochs; seconds per update (best of "
