@@ -84,14 +84,12 @@ def _train_fused(cell, td):
 def _floor(cell, td):
     """The bare native scan kernels, forward and BPTT, on buffers allocated beforehand (no autograd, no dispatch)."""
     from ctrnn_torchrl import _native
+    from ctrnn_torchrl.envs.native import cell_weights
 
     lib = _native.library()
     x = td["observation"].reshape(1, BATCH, STEPS, 1).contiguous()
     S, H, R = cell.state_size, cell.hidden_size, len(cell._rec_idx)
-    rate = (cell.dt / cell.tau).detach()
-    gain = rate * cell.psi
-    params = [t.detach().reshape(1, *t.shape).contiguous() for t in
-              (cell.w_in, cell.w_rec, cell.b_hidden, cell.w_out, cell.b_out, 1 - rate, gain, -0.5 * gain)]
+    params = cell_weights(cell)  # one network: [1, ...]
     dims = _native.int_array([1, BATCH, STEPS, 1, H, S, R])
     u0 = torch.zeros(1, BATCH, S)
     new = torch.empty

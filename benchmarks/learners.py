@@ -30,7 +30,7 @@ import torch
 
 from ctrnn_torchrl import _native
 from ctrnn_torchrl.learners import PRESETS, BatchedLearners
-from ctrnn_torchrl.envs.native import cell_weights, native_rollout
+from ctrnn_torchrl.envs.native import cell_weights, rollout_kernel_args, rollout_layout
 from ctrnn_torchrl.objectives.native_train import native_train_epochs
 
 
@@ -71,49 +71,21 @@ def measure(n: int, k: int, epochs: int, updates: int) -> dict:
     cell = learners.module.cell
     with learners.params.to_module(cell):
         weights = cell_weights(cell)
-    spec = learners._kernel_env
-    noise = learners.noise.noise.clone()
-    keys = {"observation": "observation", "state": "recurrent_state_ctrnn", "output": "ctrnn_output",
-            "context": "ctrnn_context", "prediction": "predicted_observation", "value": "state_value", "action": "action"}
+        low, high = learners.action_range
+        _, indices = rollout_layout(learners.module, learners.policy[1])
+        indices.pop("prediction_index")
+        # alive: the buffers that the pointers in args point into
+        args, *alive = rollout_kernel_args(learners._kernel_env, cell, config.max_steps, learners.noise.noise.clone(),
+                                           weights, action_low=low, action_high=high, **indices)
     lib = _native.library()
-    # the rollout kernel alone (its outputs preallocated inside native_rollout are part of the call;
-    # the tensordict assembly is not: time the C call through a minimal wrapper)
-    out["collect_floor"] = _best(lambda: _rollout_kernel_only(lib, spec, cell, weights, noise, config), 5)
+    # the rollout kernel alone, its arguments and output buffers allocated beforehand (no tensordict assembly)
+    out["collect_floor"] = _best(lambda: lib.rollout(*args), 5)
     batch = learners._training_batch()
     params = [learners.params.get(name).detach().clone() for name in learners._WEIGHTS]
     optimizer = torch.optim.Adam(params, lr=config.lr)
     out["train_floor"] = _best(lambda: native_train_epochs(learners.loss, params, weights[5:], batch, optimizer, epochs),
                                3)
-    del keys
     return out
-
-
-def _rollout_kernel_only(lib, spec, cell, weights, noise, config) -> None:
-    """One ``rollout`` kernel call with every buffer already allocated (the collection floor)."""
-    cache = _rollout_kernel_only.__dict__.setdefault("cache", {})
-    key = (spec["batch_size"], config.max_steps)
-    if key not in cache:
-        n = weights[0].shape[0]
-        total = 1
-        for s in spec["batch_size"]:
-            total *= s
-        k, T, S = total // n, config.max_steps, cell.state_size
-        f32, u8, i64 = torch.float32, torch.uint8, torch.int64
-        shape = (n, k, T)
-        outs = [torch.empty(*shape, 1, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
-                torch.empty(*shape, S, dtype=f32), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=i64),
-                torch.empty(*shape, dtype=f32), torch.empty(*shape, S, dtype=f32), torch.empty(*shape, S, dtype=f32),
-                torch.empty(*shape, dtype=f32), torch.empty(*shape, 1, dtype=f32), torch.empty(*shape, dtype=f32),
-                torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
-                torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8)]
-        dims = _native.int_array([n, k, T, 1, cell.hidden_size, S, len(cell._rec_idx), 1, 2, noise.shape[-1],
-                                  spec["max_steps"], spec["substeps"], spec["integrator"], spec["mapping"], 0])
-        a, b, h, inertia, max_torque = spec["params"]
-        envp = torch.tensor([a, b, h, inertia, max_torque, 0.0, -2.0, 2.0, 2 * torch.pi], dtype=torch.float64)
-        noise_c = noise.reshape(n, k, -1).contiguous()
-        cache[key] = (dims, envp, _native.ptr_array([*weights, None]), noise_c, outs, _native.ptr_array(outs))  # no SDE weights
-    dims, envp, wptr, noise_c, outs, optr = cache[key]
-    lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), wptr, _native.ptr(noise_c), optr)
 
 
 def main() -> None:

@@ -33,7 +33,6 @@ import argparse
 import dataclasses
 import functools
 import json
-import re
 import statistics
 import time
 from pathlib import Path
@@ -47,8 +46,9 @@ from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
 from ctrnn_torchrl.analysis.metrics import trial_mask
-from ctrnn_torchrl.envs import REWARD_RANGES, make_gym_env
+from ctrnn_torchrl.envs import REWARD_RANGES, gym_spec, make_gym_env
 from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
+from ctrnn_torchrl.learners.cli import parse_ints
 
 #: The published recurrent baseline on the same task (rl-baselines3-zoo, benchmark.md).
 ANCHOR = {
@@ -183,16 +183,8 @@ def write_summary(metrics: dict, path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
-def parse_ints(text: str) -> list[int]:
-    """``"0-2"`` -> [0, 1, 2]; ``"0,3,7"`` -> [0, 3, 7]; ``"-1"`` -> [-1]."""
-    out = []
-    for part in text.split(","):
-        match = re.fullmatch(r"\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*)?", part)
-        if match is None:
-            raise argparse.ArgumentTypeError(f"expected ints and ranges such as 0-2,5, got {text!r}")
-        lo, hi = match.groups()
-        out.extend(range(int(lo), int(hi) + 1) if hi is not None else [int(lo)])
-    return out
+#: Ints and ranges that may be negative (an index from the end, as --hide -1).
+_signed_ints = functools.partial(parse_ints, negative=True)
 
 
 def parse_set(items: Sequence[str]) -> dict:
@@ -219,11 +211,11 @@ def parse_set(items: Sequence[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=parse_ints, default=[0, 1, 2], help="learners, batched: e.g. 0-2 or 0,5")
+    parser.add_argument("--seeds", type=_signed_ints, default=[0, 1, 2], help="learners, batched: e.g. 0-2 or 0,5")
     parser.add_argument("--max-trials", type=int, default=300, help="episodes per learner (default 300)")
     parser.add_argument("--out", type=Path, default=Path("runs/gym_pomdp"), help="output folder")
     parser.add_argument("--env-id", default="Pendulum-v1", help="a Gymnasium id (default Pendulum-v1)")
-    parser.add_argument("--hide", type=parse_ints, default=[2],
+    parser.add_argument("--hide", type=_signed_ints, default=[2],
                         help="observation entries to hide (default 2: theta_dot)")
     parser.add_argument("--reward-range", type=lambda s: tuple(map(float, s.split(","))), default=None,
                         metavar="LOW,HIGH", help="per-step reward range (default: known for Pendulum-v1)")
@@ -244,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     if config.trials_per_update != 1:
         parser.error(f"trials_per_update={config.trials_per_update}: this recipe's Gymnasium envs run one trial "
                      "per learner (batch size (num_envs,)); only 1 is supported here.")
-    reward_range = args.reward_range or REWARD_RANGES.get(args.env_id)
+    reward_range = args.reward_range or REWARD_RANGES.get(gym_spec(args.env_id).id)  # as make_gym_env looks it up
     factory = functools.partial(
         make_gym_pomdp_env, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,
         reward_range=reward_range, seeds=args.seeds,

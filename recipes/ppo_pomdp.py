@@ -43,7 +43,6 @@ import argparse
 import ast
 import json
 import math
-import re
 import statistics
 import sys
 import time
@@ -67,6 +66,7 @@ from torchrl.record.loggers import CSVLogger
 
 from ctrnn_torchrl.analysis.metrics import is_balanced, trial_mask
 from ctrnn_torchrl.envs import gym_spec, make_gym_env, make_swingup_env
+from ctrnn_torchrl.learners.cli import parse_ints
 from ctrnn_torchrl.modules import CTRNNModule
 
 CORES = ("ctrnn", "gru", "lstm")
@@ -95,20 +95,6 @@ NORM_STEPS = 1000
 
 
 # ----------------------------------------------------------------------------- command line
-
-
-def parse_ints(text: str) -> list[int]:
-    """``"0-2"`` -> [0, 1, 2]; ``"1,3"`` -> [1, 3]."""
-    out = []
-    for part in text.split(","):
-        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
-        if match is None:
-            raise argparse.ArgumentTypeError(f"expected ints and ranges such as 0-2,5, got {text!r}")
-        lo, hi = match.groups()
-        if hi is not None and int(hi) < int(lo):
-            raise argparse.ArgumentTypeError(f"empty range {part!r} in {text!r}")
-        out.extend(range(int(lo), int(hi) + 1) if hi is not None else [int(lo)])
-    return out
 
 
 def parse_set(items: list[str], hidden: int) -> dict:

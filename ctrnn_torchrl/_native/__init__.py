@@ -90,12 +90,11 @@ def _declare(lib) -> None:
         getattr(lib, f"ou_filter_{suffix}").argtypes = [i64, i64, _P, real, real, _P]
     lib.pendulum_advance.argtypes = [i64, _P, _P, _P, f64, f64, f64, i64, i64]
     lib.rollout.argtypes = [_P] * 6
-    lib.sincos_array.argtypes = [i64, _P, _P, _P]
     lib.train_epochs_lanes_f32.argtypes = [_P] * 16
     for name in ("scan_forward_f32", "scan_forward_f64", "scan_backward_f32", "scan_backward_f64",
                  "sigmoid_f32", "sigmoid_f64", "discounted_reverse_cumsum_f32", "discounted_reverse_cumsum_f64",
                  "train_epochs_f32", "train_epochs_f64", "ou_filter_f32", "ou_filter_f64",
-                 "pendulum_advance", "rollout", "train_epochs_lanes_f32", "sincos_array"):
+                 "pendulum_advance", "rollout", "train_epochs_lanes_f32"):
         getattr(lib, name).restype = None
 
 

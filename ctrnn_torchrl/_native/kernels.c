@@ -19,27 +19,21 @@
 #define REAL float
 #define REAL_IS_FLOAT 1
 #define FN(name) name##_f32
-#define EXP expf
 #define SQRT sqrtf
 #include __FILE__
 #undef REAL
 #undef REAL_IS_FLOAT
 #undef FN
-#undef EXP
 #undef SQRT
 #define REAL double
 #define REAL_IS_FLOAT 0
 #define FN(name) name##_f64
-#define EXP exp
 #define SQRT sqrt
 #include __FILE__
 #undef REAL
 #undef REAL_IS_FLOAT
 #undef FN
-#undef EXP
 #undef SQRT
-
-int ctrnn_native_version(void) { return 6; }
 
 /* ---------------------------------------------------------------- train_epochs across learners in SIMD lanes
  * The same arithmetic as train_epochs_f32, in the same order, with LANES learners side by side: lane l of
@@ -308,10 +302,6 @@ static inline void sincos_d(double x, double *s, double *c) {
 static inline double sin_d(double x) { double s, c; sincos_d(x, &s, &c); return s; }
 static inline double cos_d(double x) { double s, c; sincos_d(x, &s, &c); return c; }
 
-void sincos_array(int64_t n, const double *x, double *s, double *c) {
-    for (int64_t i = 0; i < n; i++) sincos_d(x[i], s + i, c + i);
-}
-
 /* n classical RK4 (integrator 0) or explicit Euler (1) steps of size h of
  * theta'' = a sin(theta) + b theta' + drive; the same operations, in the same order,
  * as ctrnn_torchrl/envs/pendulum.py. */
@@ -360,14 +350,6 @@ static inline float observe_angle(float theta, int64_t mapping) {
         o = m / two_pi;
     }
     return o < 0.0f ? 0.0f : (o > 1.0f ? 1.0f : o);
-}
-
-static inline void observe(float *obs, double theta, double omega, int64_t mapping, int64_t full, float vscale) {
-    obs[0] = observe_angle((float)theta, mapping);
-    if (full) {
-        float v = 0.5f + (float)omega * vscale;
-        obs[1] = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
-    }
 }
 
 /* dims: E, B, T, I, H, S, R, value_idx, action_idx, noise_len, max_steps, substeps, integrator, mapping, full_obs

@@ -125,7 +125,7 @@ class LearnerRecord:
         ``params`` are that network's parameters (kept, as a copy, if it is the
         best so far: the first balanced network, else the best return).
         """
-        ret, balanced, _ = _trial_scores(trial)
+        ret, balanced, hold = _trial_scores(trial)
         self.evals.append((trials, ret, balanced))
         self.eval_s += eval_s
         first = balanced and not self.learned_balance
@@ -137,7 +137,7 @@ class LearnerRecord:
             self.best_params, self.best_params_trial = params.detach().clone(), trials
         self.best_eval_return = max(self.best_eval_return, ret)
         self.eval_return, self.kept_balance = ret, balanced
-        self.eval_success = bool(_trial_scores(trial)[2])
+        self.eval_success = bool(hold)
         self.snapshots["last eval"] = trial.clone()
         return balanced
 

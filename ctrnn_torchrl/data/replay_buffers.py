@@ -175,4 +175,4 @@ class ConsolidationReplayBuffer(TensorDictReplayBuffer):
 
     def _take(self, slots: torch.Tensor) -> TensorDictBase:
         """The trials at storage ``slots``, as ``self[slots]`` would give (a copy)."""
-        return self.storage._storage[slots].clone()
+        return self.storage._storage[slots]  # indexing by a tensor of slots copies

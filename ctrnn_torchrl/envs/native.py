@@ -15,6 +15,8 @@ attributes (the env floor does not import the modules).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TensorDictPrimer, TransformedEnv
@@ -65,16 +67,60 @@ WEIGHTS = ("w_in", "w_rec", "b_hidden", "w_out", "b_out")
 
 
 def cell_weights(cell) -> list[torch.Tensor]:
-    """The kernel's parameters of a cell holding stacked parameters ``[E, ...]``: the five weights, then
-    the leak ``decay``, ``gain`` and ``offset`` of Eq. 10 (``[E, S]`` each), float32 and contiguous."""
+    """The kernel's parameters of a cell holding stacked parameters ``[E, ...]`` (or one network's, then
+    ``E = 1``): the five weights, then the leak ``decay``, ``gain`` and ``offset`` of Eq. 10 (``[E, S]``
+    each), float32 and contiguous."""
     with torch.no_grad():
         w = [getattr(cell, name) for name in WEIGHTS]
-        if w[0].dim() != 3:
-            raise ValueError(f"expected stacked parameters [E, ...], got w_in of shape {tuple(w[0].shape)}.")
+        if w[0].dim() not in (2, 3):
+            raise ValueError(f"expected parameters [E, ...] or one network's, got w_in of shape {tuple(w[0].shape)}.")
         rate = cell.dt / cell.tau
         gain = rate * cell.psi
         coef = [1.0 - rate, gain, -0.5 * gain]
-        return [t.detach().to(torch.float32).contiguous() for t in (*w, *coef)]
+        out = [t.detach().to(torch.float32).contiguous() for t in (*w, *coef)]
+        return [t.unsqueeze(0) for t in out] if w[0].dim() == 2 else out
+
+
+def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, weights=None, sde=None, *,
+                        value_index: int, action_index: int, action_low: float, action_high: float):
+    """The ``rollout`` kernel's arguments and its output buffers, for :func:`native_rollout` (or a benchmark
+    that times the bare call): ``lib.rollout(*args)`` fills ``outs``. ``args`` are pointers into ``outs``
+    and into the tensors of ``keep``: hold all three while the kernel may run."""
+    obs_size = 1 if spec["velocity_scale"] is None else 2
+    if cell.input_size != obs_size:
+        raise ValueError(f"the cell takes {cell.input_size} inputs, the env observes {obs_size}.")
+    params = cell_weights(cell) if weights is None else weights
+    n = params[0].shape[0]
+    total = math.prod(spec["batch_size"])
+    if total % n:
+        raise ValueError(f"{n} networks do not divide a batch of {tuple(spec['batch_size'])} pendulums.")
+    k = total // n
+    H, S, R = cell.hidden_size, cell.state_size, len(cell._rec_idx)
+    T = int(steps)
+    noise = noise.to(torch.float32).reshape(n, k, -1).contiguous()
+    dims = _native.int_array([
+        n, k, T, obs_size, H, S, R, value_index, action_index, noise.shape[-1], spec["max_steps"], spec["substeps"],
+        spec["integrator"], spec["mapping"], int(obs_size == 2),
+    ])
+    a, b, h, inertia, max_torque = spec["params"]
+    envp = torch.tensor([a, b, h, inertia, max_torque, spec["velocity_scale"] or 0.0, action_low, action_high,
+                         OVER_ROTATION], dtype=torch.float64)
+    f32, u8, i64 = torch.float32, torch.uint8, torch.int64
+    shape = (n, k, T)
+    outs = [
+        torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
+        torch.empty(*shape, S, dtype=f32), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=i64),
+        torch.empty(*shape, dtype=f32), torch.empty(*shape, S, dtype=f32), torch.empty(*shape, S, dtype=f32),
+        torch.empty(*shape, dtype=f32), torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32),
+        torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
+        torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8),
+    ]
+    if sde is not None:
+        sde = sde.to(torch.float32).reshape(n, k, cell.hidden_size).contiguous()
+    keep = (dims, envp, params, sde, noise, cell._rec_idx)
+    args = (_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array([*params, sde]),
+            _native.ptr(noise), _native.ptr_array(outs))
+    return args, outs, keep
 
 
 def native_rollout(
@@ -118,41 +164,10 @@ def native_rollout(
     """
     lib = _native.library()
     batch = spec["batch_size"]
-    obs_size = 1 if spec["velocity_scale"] is None else 2
-    if cell.input_size != obs_size:
-        raise ValueError(f"the cell takes {cell.input_size} inputs, the env observes {obs_size}.")
-    params = cell_weights(cell) if weights is None else weights
-    n = params[0].shape[0]
-    total = 1
-    for size in batch:
-        total *= size
-    if total % n:
-        raise ValueError(f"{n} networks do not divide a batch of {tuple(batch)} pendulums.")
-    k = total // n
-    H, S, R = cell.hidden_size, cell.state_size, len(cell._rec_idx)
-    T = int(steps)
-    noise = noise.to(torch.float32).reshape(n, k, -1).contiguous()
-    dims = _native.int_array([
-        n, k, T, obs_size, H, S, R, value_index, action_index, noise.shape[-1], spec["max_steps"], spec["substeps"],
-        spec["integrator"], spec["mapping"], int(obs_size == 2),
-    ])
-    a, b, h, inertia, max_torque = spec["params"]
-    envp = torch.tensor([a, b, h, inertia, max_torque, spec["velocity_scale"] or 0.0, action_low, action_high,
-                         OVER_ROTATION], dtype=torch.float64)
-    f32, u8, i64 = torch.float32, torch.uint8, torch.int64
-    shape = (n, k, T)
-    outs = [
-        torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
-        torch.empty(*shape, S, dtype=f32), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=i64),
-        torch.empty(*shape, dtype=f32), torch.empty(*shape, S, dtype=f32), torch.empty(*shape, S, dtype=f32),
-        torch.empty(*shape, dtype=f32), torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32),
-        torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
-        torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8),
-    ]
-    if sde is not None:
-        sde = sde.to(torch.float32).reshape(n, k, cell.hidden_size).contiguous()
-    lib.rollout(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array([*params, sde]),
-                _native.ptr(noise), _native.ptr_array(outs))
+    args, outs, _keep = rollout_kernel_args(spec, cell, steps, noise, weights, sde, value_index=value_index,
+                                            action_index=action_index, action_low=action_low, action_high=action_high)
+    lib.rollout(*args)
+    T, obs_size = int(steps), outs[0].shape[-1]
     (obs, theta, theta_dot, state, is_init, step, ep_reward, act, next_state, action, next_obs, next_theta,
      next_theta_dot, reward, next_ep_reward, next_step, terminated, truncated) = outs
     out_batch = (*batch, T)
@@ -203,6 +218,17 @@ def native_rollout(
     return td
 
 
+def rollout_layout(module, head) -> tuple[dict, dict]:
+    """The tensordict keys and output-unit indices :func:`native_rollout` takes, read from a
+    ``CTRNNModule`` and its ``ActorCriticHead``: ``(keys, {"value_index", "action_index", "prediction_index"})``."""
+    keys = {"observation": module.in_keys[0], "state": module.in_keys[1], "output": module.out_keys[0],
+            "context": module.out_keys[1] if len(module.out_keys) == 3 else None,
+            "prediction": head.prediction_key, "value": head.value_key, "action": head.action_key}
+    unit = {key: first for key, (first, _) in head.indices.items()}
+    return keys, {"value_index": unit[head.value_key], "action_index": unit[head.action_key],
+                  "prediction_index": unit.get(head.prediction_key)}
+
+
 def policy_rollout(env, policy, steps: int, *, break_when_any_done: bool = True):
     """``env.rollout(steps, policy)`` for one noise-free CTRNN policy, natively where the env allows it.
 
@@ -219,21 +245,10 @@ def policy_rollout(env, policy, steps: int, *, break_when_any_done: bool = True)
     if spec is None or spec["batch_size"] != () or cell is None or len(policy) != 2:
         return env.rollout(steps, policy, break_when_any_done=break_when_any_done)
     spec = {**spec, "batch_size": (1,)}
-    with torch.no_grad():
-        rate = cell.dt / cell.tau
-        gain = rate * cell.psi
-        weights = [t.detach().to(torch.float32).reshape(1, *t.shape).contiguous() for t in
-                   (cell.w_in, cell.w_rec, cell.b_hidden, cell.w_out, cell.b_out, 1.0 - rate, gain, -0.5 * gain)]
-    indices = head.indices
-    value_key = next(k for k in indices if k not in (head.action_key,) and "value" in str(k))
-    prediction = [k for k in indices if k not in (head.action_key, value_key)]
-    keys = {"observation": module.in_keys[0], "state": module.in_keys[1], "output": module.out_keys[0],
-            "context": module.out_keys[1] if len(module.out_keys) == 3 else None,
-            "prediction": prediction[0] if prediction else None, "value": value_key, "action": head.action_key}
-    out = native_rollout(spec, cell, steps, torch.zeros(1, 1), weights, value_index=indices[value_key][0],
-                         action_index=indices[head.action_key][0],
-                         prediction_index=indices[prediction[0]][0] if prediction else None,
-                         action_low=head.low, action_high=head.high, keys=keys)[0]
+    weights = cell_weights(cell)  # one network: [1, ...]
+    keys, indices = rollout_layout(module, head)
+    out = native_rollout(spec, cell, steps, torch.zeros(1, 1), weights, action_low=head.low, action_high=head.high,
+                         keys=keys, **indices)[0]
     if break_when_any_done:
         done = out.get(("next", "done")).squeeze(-1)
         if bool(done.any()):

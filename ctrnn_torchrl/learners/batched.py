@@ -22,7 +22,7 @@ from ..objectives import CTRNNActorCriticLoss
 from ..modules.fused import discounted_reverse_cumsum
 from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
-from ..envs.native import cell_weights, native_rollout, swingup_kernel_env
+from ..envs.native import cell_weights, native_rollout, rollout_layout, swingup_kernel_env
 
 __all__ = ["BatchedLearners"]
 
@@ -163,7 +163,6 @@ class BatchedLearners:
         head = ActorCriticHead(0, value_index, action_index, prediction_size=obs_size, low=low, high=high)
         self.policy = TensorDictSequential(self.module, head, self.noise)
         self._noise_free_policy = TensorDictSequential(self.module, head)
-        self._indices = {"value_index": value_index, "action_index": action_index, "prediction_index": 0}
         self.env.append_transform(self.module.make_tensordict_primer())
         self._kernel_env = swingup_kernel_env(self.env) if native and _native.available() else None
         self.native = self._kernel_env is not None
@@ -189,7 +188,6 @@ class BatchedLearners:
             fused=True,
         )
         self.loss.set_keys(reward=TRAIN_REWARD)
-        self.native_train = False
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
         # Stepped once a trial; a constant factor 1 unless lr_end is set.
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
@@ -228,10 +226,17 @@ class BatchedLearners:
         ``sigma_after_hold`` set, a learner that has had a noisy hold explores
         with at most that std from then on.
         """
+        return self._after_hold(self._on_schedule(self.sigma_start, self.sigma_end, trial))
+
+    def _on_schedule(self, start: torch.Tensor, end: torch.Tensor, trial: int) -> torch.Tensor:
+        """``start`` -> ``end`` linearly over each learner's ``sigma_decay_trials``, then ``end``."""
         frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
-        sigma = self.sigma_start + frac * (self.sigma_end - self.sigma_start)
-        return torch.where(self.held & ~torch.isnan(self.sigma_after_hold),
-                           torch.minimum(sigma, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), sigma)
+        return start + frac * (end - start)
+
+    def _after_hold(self, value: torch.Tensor) -> torch.Tensor:
+        """``value`` capped at ``sigma_after_hold`` for the learners that have had a noisy hold (where it is set)."""
+        capped = self.held & ~torch.isnan(self.sigma_after_hold)
+        return torch.where(capped, torch.minimum(value, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), value)
 
     @torch.no_grad()
     def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
@@ -268,8 +273,7 @@ class BatchedLearners:
 
     def param_sigma(self, trial: int) -> torch.Tensor:
         """Each learner's std of the per-trial weight perturbation (``param_noise``) at ``trial``."""
-        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
-        return self.param_start + frac * (self.param_end - self.param_start)
+        return self._on_schedule(self.param_start, self.param_end, trial)
 
     def _perturbed_weights(self, param_sigma: torch.Tensor) -> list[torch.Tensor]:
         """One perturbed copy of each learner's network per trial, ``[N * K, ...]`` (state-dependent exploration).
@@ -297,24 +301,21 @@ class BatchedLearners:
 
     def sde_sigma(self, trial: int) -> torch.Tensor:
         """Each learner's state-dependent exploration scale (``sde_noise``) at ``trial``, on the sigma schedule."""
-        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
-        sde = self.sde_start + frac * (self.sde_end - self.sde_start)
-        return torch.where(self.held & ~torch.isnan(self.sigma_after_hold), sde * 0.0 + torch.minimum(
-            sde, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), sde)
+        return self._after_hold(self._on_schedule(self.sde_start, self.sde_end, trial))
+
+    @property
+    def _indices(self) -> dict:
+        """The output units the head reads (``value_index``, ``action_index``, ``prediction_index``)."""
+        return rollout_layout(self.module, self.policy[1])[1]
 
     def _rollout(self, env, spec, steps, policy, noise, weights=None, sde=None) -> TensorDictBase:
         """``env.rollout(steps, policy)`` with every learner's network, or the same in one native call."""
         with self.params.to_module(self.module.cell):
             if spec is not None:
                 low, high = self.action_range
-                module, head = self.module, self.policy[1]
-                keys = {
-                    "observation": module.in_keys[0], "state": module.in_keys[1], "output": module.out_keys[0],
-                    "context": module.out_keys[1] if len(module.out_keys) == 3 else None,
-                    "prediction": "predicted_observation", "value": "state_value", "action": head.action_key,
-                }
-                return native_rollout(spec, module.cell, steps, noise, weights, sde, action_low=low, action_high=high,
-                                      keys=keys, **self._indices)
+                keys, indices = rollout_layout(self.module, self.policy[1])
+                return native_rollout(spec, self.module.cell, steps, noise, weights, sde, action_low=low,
+                                      action_high=high, keys=keys, **indices)
             return env.rollout(steps, policy, break_when_any_done=False)
 
     def _trials(self, rollout: TensorDictBase) -> TensorDictBase:
@@ -458,8 +459,6 @@ class BatchedLearners:
         trials (a Monte Carlo advantage against the policy's own average, as in
         PI2-style path-integral updates) instead of ``sigma(phi r_hat)``.
         """
-        if self.trials_per_update < 2:
-            raise ValueError("latest_gate='population' compares the trials of an update: it needs trials_per_update > 1.")
         mask = rollout.get("mask").to(torch.float32)
         reward = rollout.get(("next", TRAIN_REWARD)).squeeze(-1) * mask
         discount = (1.0 - 1.0 / self.loss.tau_value.reshape(-1)).view(-1, 1).expand(reward.shape[:-1])

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import ast
 import itertools
+import re
 
 from .config import PER_LEARNER, PRESETS, LearnerConfig
 
@@ -33,6 +34,23 @@ def parse_seeds(text: str) -> list[int]:
     if duplicates:
         raise ValueError(f"seed(s) {duplicates} given twice: two learners would be one")
     return seeds
+
+
+def parse_ints(text: str, *, negative: bool = False) -> list[int]:
+    """An argparse ``type`` for lists of ints: ``"0-2"`` -> [0, 1, 2]; ``"1,3"`` -> [1, 3]; with
+    ``negative``, ``"-1"`` -> [-1] (e.g. an index from the end). A bad item or a descending range is an
+    :class:`argparse.ArgumentTypeError` naming it."""
+    number = r"-?\d+" if negative else r"\d+"
+    out: list[int] = []
+    for part in text.split(","):
+        match = re.fullmatch(rf"\s*({number})\s*(?:-\s*({number})\s*)?", part)
+        if match is None:
+            raise argparse.ArgumentTypeError(f"expected ints and ranges such as 0-2,5, got {text!r}")
+        lo, hi = match.groups()
+        if hi is not None and int(hi) < int(lo):
+            raise argparse.ArgumentTypeError(f"empty range {part!r} in {text!r}")
+        out.extend(range(int(lo), int(hi) + 1) if hi is not None else [int(lo)])
+    return out
 
 
 def split_assignment(item: str) -> tuple[str, str]:

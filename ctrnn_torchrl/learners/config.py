@@ -196,7 +196,7 @@ class LearnerConfig:
             )
         if self.latest_gate != "td" and not self.train_latest:
             raise ValueError(f"latest_gate={self.latest_gate!r} grades the trials just collected: it needs train_latest=True.")
-        if self.latest_gate == "population" and not (self.train_latest and self.trials_per_update > 1):
+        if self.latest_gate == "population" and self.trials_per_update < 2:  # (train_latest: checked above)
             raise ValueError("latest_gate='population' grades the trials just collected against each other: it needs "
                              f"train_latest=True and trials_per_update > 1, got {self.train_latest}, "
                              f"{self.trials_per_update}.")

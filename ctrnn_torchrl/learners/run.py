@@ -339,12 +339,11 @@ class SwingUpRun:
             while not self._stop and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
                 t0 = time.perf_counter()
                 before = self.learners.trial
-                saved = False
                 result = self.step()
-                if (time.perf_counter() - self._last_save >= self.checkpoint_every
-                        or self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold)):
+                saved = (time.perf_counter() - self._last_save >= self.checkpoint_every
+                         or self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold))
+                if saved:
                     self.save()
-                    saved = True
                 result["saved"] = saved
                 if on_update is not None:
                     on_update(result)

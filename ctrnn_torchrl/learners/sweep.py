@@ -127,12 +127,8 @@ def progress_metrics(run: SwingUpRun, result: dict) -> dict:
     }
 
 
-def _trial_dirname(trial) -> str:
-    """Tune's ``trial_dirname_creator``: the trial's folder is its setting's label."""
-    return trial.config["setting"]
-
-
-def _trial_name(trial) -> str:
+def _trial_label(trial) -> str:
+    """Tune's ``trial_dirname_creator`` and ``trial_name_creator``: the setting's label names the trial and its folder."""
     return trial.config["setting"]
 
 
@@ -358,7 +354,7 @@ class RaySweep:
                 tuner = tune.Tuner(
                     trainable,
                     param_space={"setting": tune.grid_search([t.label for t in self.trials])},
-                    tune_config=tune.TuneConfig(trial_dirname_creator=_trial_dirname, trial_name_creator=_trial_name),
+                    tune_config=tune.TuneConfig(trial_dirname_creator=_trial_label, trial_name_creator=_trial_label),
                     run_config=tune.RunConfig(
                         name=EXPERIMENT, storage_path=str(self.out), verbose=self.verbose, callbacks=_crash_callbacks(),
                         failure_config=tune.FailureConfig(max_failures=self.max_failures),

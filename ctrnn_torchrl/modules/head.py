@@ -55,7 +55,8 @@ class ActorCriticHead(TensorDictModuleBase):
         self.indices = {value_key: (value_index, 1), action_key: (action_index, 1)}
         if prediction_index is not None:
             self.indices[prediction_key] = (prediction_index, prediction_size)
-        self.action_key = action_key
+        self.action_key, self.value_key = action_key, value_key
+        self.prediction_key = prediction_key if prediction_index is not None else None
         self.low, self.high = low, high
         self.in_keys = [in_key]
         self.out_keys = list(self.indices)

@@ -43,7 +43,8 @@ def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metada
         "module_keys": {"in_keys": list(module.in_keys), "out_keys": list(module.out_keys)},
         "head": {
             "indices": {str(k): list(v) for k, v in head.indices.items()}, "low": head.low, "high": head.high,
-            "in_key": head.in_keys[0], "action_key": head.action_key,
+            "in_key": head.in_keys[0], "action_key": head.action_key, "value_key": head.value_key,
+            "prediction_key": head.prediction_key,
         },
         "metadata": dict(metadata or {}),
     }
@@ -98,7 +99,8 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
     h = state["head"]
     indices = {k: tuple(v) for k, v in h["indices"].items()}
     action_key = h["action_key"]
-    value_key = next(k for k in indices if k not in (action_key,) and indices[k][1] == 1 and "value" in k)
+    value_key = h.get("value_key") or next(  # files written before the head's keys were saved: by name
+        k for k in indices if k not in (action_key,) and indices[k][1] == 1 and "value" in k)
     prediction = [k for k in indices if k not in (action_key, value_key)]
     head = ActorCriticHead(
         indices[prediction[0]][0] if prediction else None, indices[value_key][0], indices[action_key][0],
