@@ -22,9 +22,10 @@ $(STAMP): pyproject.toml
 reproduce: $(STAMP)
 	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 6400 --until-balanced --out runs/reproduce
 
-# the test suite also runs the Ray Tune sweep (tests/test_sweep.py): the optional extra `ray`
+# the test suite also runs the Ray Tune sweep (tests/test_sweep.py) and the sb3 peer (tests/test_peers.py):
+# the optional extras `ray` and `peers`
 $(VENV)/.installed-ray: $(STAMP)
-	$(PY) -m pip install -q -e ".[test,ray]"
+	$(PY) -m pip install -q -e ".[test,ray,peers]"
 	touch $@
 
 test: $(VENV)/.installed-ray

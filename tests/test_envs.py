@@ -338,3 +338,42 @@ def test_a_step_without_an_action_names_the_key():
     td = env.reset()
     with pytest.raises(KeyError, match="'action'"):
         env.step(td)
+
+
+def test_discounted_return_scaling_follows_the_running_return_by_hand():
+    from tensordict import TensorDict
+
+    from ctrnn_torchrl.envs.pomdp import DiscountedReturnScaling
+
+    gamma, scale = 0.9, DiscountedReturnScaling(0.9)
+    rewards = [[1.0, -2.0], [0.5, 3.0], [2.0, 1.0], [1.0, 1.0]]
+    dones = [[False, False], [True, False], [False, False], [False, True]]
+    count, mean, var, ret = 1e-4, 0.0, 1.0, [0.0, 0.0]
+    for r, d in zip(rewards, dones):
+        ret = [gamma * g + x for g, x in zip(ret, r)]
+        b_mean = sum(ret) / 2
+        b_var = sum((g - b_mean) ** 2 for g in ret) / 2
+        total = count + 2
+        delta = b_mean - mean
+        var = (var * count + b_var * 2 + delta**2 * count * 2 / total) / total
+        mean, count = mean + delta * 2 / total, total
+        expected = [max(-10.0, min(10.0, x / (var + 1e-8) ** 0.5)) for x in r]
+        nxt = TensorDict({"reward": torch.tensor(r).unsqueeze(-1), "done": torch.tensor(d).unsqueeze(-1)}, [2])
+        out = scale._step(TensorDict({}, [2]), nxt)
+        torch.testing.assert_close(out["reward"].squeeze(-1), torch.tensor(expected), rtol=1e-6, atol=1e-6)
+        ret = [0.0 if done else g for g, done in zip(ret, d)]
+    assert scale.count.item() == pytest.approx(count) and scale.var.item() == pytest.approx(var)
+    frozen = scale.freeze()
+    before = frozen.var.clone()
+    frozen._step(TensorDict({}, [2]), TensorDict({"reward": torch.ones(2, 1), "done": torch.zeros(2, 1, dtype=torch.bool)}, [2]))
+    assert torch.equal(frozen.var, before)
+
+
+def test_check_hide_names_the_index_and_the_size():
+    from ctrnn_torchrl.envs.pomdp import check_hide
+
+    assert check_hide("Pendulum-v1", [-1]) == [-1]
+    for hide, needle in (([3], "index 3 is outside Pendulum-v1's observation of 3"), ([0, 1, 2], "every entry"),
+                         ([2, -1], "twice")):
+        with pytest.raises(ValueError, match=needle):
+            check_hide("Pendulum-v1", hide)

@@ -1,5 +1,4 @@
 """The recurrent PPO recipe: it runs end to end for every core and task kind, and its evaluation is sound."""
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -7,16 +6,15 @@ from pathlib import Path
 import pytest
 import torch
 
+from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+from ctrnn_torchrl.envs.pomdp import episode_steps, make_task_env
+from ctrnn_torchrl.recipes import ppo_pomdp as ppo
+
 torch.set_num_threads(1)
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("ppo_pomdp", ROOT / "recipes" / "ppo_pomdp.py")
-ppo = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(ppo)
-
-# Two batches of 2 envs x 100 steps, trained in chunks of 50 steps; tiny networks.
-TINY = ["--num-envs", "2", "--frames-per-batch", "200", "--seq-len", "50", "--frames", "400", "--epochs", "2",
-        "--minibatches", "2", "--evals", "2", "--eval-episodes", "3", "--hidden", "8", "--head", "8"]
+# Two batches of 2 envs x 100 steps, minibatches of 100 steps in chunks of 50; tiny networks.
+TINY = ["--num-envs", "2", "--steps", "100", "--batch-size", "100", "--seq-len", "50", "--frames", "400",
+        "--epochs", "2", "--evals", "2", "--eval-episodes", "3", "--hidden", "8", "--head", "8"]
 
 
 def _check_run(out: Path, cores, seeds, frames=400):
@@ -75,8 +73,8 @@ def test_discrete_actions_and_learnt_tau_on_cartpole(tmp_path):
 
 
 def test_swingup_reports_the_balance_test(tmp_path):
-    argv = ["--env", "swingup", "--core", "gru", "--num-envs", "2", "--frames-per-batch", "240", "--seq-len", "120",
-            "--frames", "480", "--epochs", "1", "--minibatches", "2", "--evals", "1", "--eval-episodes", "2",
+    argv = ["--env", "swingup", "--core", "gru", "--num-envs", "2", "--steps", "120", "--batch-size", "120",
+            "--seq-len", "120", "--frames", "480", "--epochs", "1", "--evals", "1", "--eval-episodes", "2",
             "--hidden", "8", "--head", "8", "--out", str(tmp_path)]
     assert ppo.main(argv) == 0
     m = json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())
@@ -89,22 +87,32 @@ def test_swingup_reports_the_balance_test(tmp_path):
     assert "first balance" in (tmp_path / "summary.md").read_text()
 
 
+def _agent(core, env_id="CartPole-v1", extra=()):
+    args = ppo.parse_args(["--env-id", env_id, "--core", core, "--hidden", "8", "--head", "8", *extra])
+    torch.manual_seed(0)
+    env, obs_norm = ppo.make_env(args, 0)
+    return args, env, obs_norm, ppo.make_agent(core, args, env)
+
+
 @pytest.mark.parametrize("core", ["ctrnn", "lstm"])
 def test_evaluation_is_deterministic_and_resets_the_state(core):
-    args = ppo.parse_args(["--env-id", "CartPole-v1", "--core", core, "--hidden", "8", "--head", "8"])
-    torch.manual_seed(0)
-    obs_norm = ppo.fit_obs_norm(args, 0)
-    env = ppo.make_env(args, 2, 0, obs_norm)
-    actor, critic, cores = ppo.make_agent(core, args, env)
-    first = ppo.eval_rollout(args, actor, cores, obs_norm, 4)
-    second = ppo.eval_rollout(args, actor, cores, obs_norm, 4)
-    torch.testing.assert_close(first["action"], second["action"], rtol=0, atol=0)
-    assert ppo.evaluate(args, actor, cores, obs_norm, 4) == ppo.evaluate(args, actor, cores, obs_norm, 4)
+    args, _, _, agent = _agent(core)
+    policy, cores = agent["policy"], agent["cores"]
+
+    def evaluate(n):
+        return evaluate_policy(args.task, policy, hide=args.hide, primers=agent["primers"](), episodes=n)
+
+    assert evaluate(4) == evaluate(4)
     # Episode j starts from the same seed in any batch: the first 2 of 4 episodes are those of a batch of 2.
-    assert ppo.evaluate(args, actor, cores, obs_norm, 2)["returns"] == ppo.evaluate(
-        args, actor, cores, obs_norm, 4)["returns"][:2]
+    assert evaluate(2)["returns"] == evaluate(4)["returns"][:2]
     # An untrained policy drops the pole early, so the rollout holds later episodes: at every episode start
     # ("is_init") the state entering the step is zero, and elsewhere it is not.
+    env = make_task_env(args.task, 4, hide=args.hide, seed=0)
+    for primer in agent["primers"]():
+        env.append_transform(primer)
+    from torchrl.envs import ExplorationType, set_exploration_type
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        first = env.rollout(episode_steps(args.task), policy, break_when_any_done=False)
     state_keys = [k for k in cores[0].in_keys if k not in ("observation", "is_init")]
     is_init = first["is_init"].squeeze(-1)
     assert is_init[:, 0].all() and is_init[:, 1:].any()
@@ -121,6 +129,23 @@ def test_evaluation_is_deterministic_and_resets_the_state(core):
                                    cores[0](noisy)[cores[0].out_keys[0]])
 
 
+def test_gsde_noise_is_redrawn_every_k_steps_and_the_loss_scores_the_stored_action():
+    args, env, _, agent = _agent("gru", "Pendulum-v1", ["--gsde", "3"])
+    for primer in agent["primers"]():
+        env.append_transform(primer)
+    from torchrl.envs import ExplorationType, set_exploration_type
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        trial = env.rollout(10, agent["policy"])
+    eps = trial["_eps_gSDE"]
+    changed = [bool((eps[:, t] != eps[:, t - 1]).any()) for t in range(1, 10)]
+    assert changed == [t % 3 == 0 for t in range(1, 10)]
+    # the noisy action is the gSDE module's, and the loss actor's log-prob of it is the stored one
+    assert not torch.allclose(trial["action"], trial["loc"])
+    with torch.no_grad():
+        dist = agent["loss_actor"].get_dist(trial.clone())
+    torch.testing.assert_close(dist.log_prob(trial["action"]), trial["action_log_prob"], rtol=0, atol=1e-5)
+
+
 def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
     out = tmp_path / "run"
     cases = [
@@ -132,6 +157,10 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         (["--set", "learn_tau=yes"], "learn_tau"),
         (["--set", "learn_tau=True", "tau=1"], "tau > 1"),
         (["--seq-len", "100"], "--seq-len"),
+        (["--batch-size", "100"], "--batch-size"),
+        (["--hide", "99"], "--hide: hide: index 99"),
+        (["--hide", "0,1,2"], "every entry"),
+        (["--hide", "1,1"], "twice"),
         (["--frames", "100"], "--frames"),
         (["--env-id", "NoSuchEnv-v0"], "--env-id"),
         (["--env-id", "no_such_module:Thing-v0"], "no_such_module"),
@@ -157,6 +186,7 @@ def test_module_env_id(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     args = ppo.parse_args(["--env-id", "my_tasks:MyCartPole-v0", "--hide", "1,3"])
     assert args.task == "MyCartPole-v0" and args.hide == [1, 3]
-    env = ppo.make_env(args, 2, 0, None)
+    args.num_envs = 2
+    env, _ = ppo.make_env(args, 0)
     assert env.observation_spec["observation"].shape == (2, 2)
     assert env.rollout(60, break_when_any_done=False)["next", "step_count"].max() <= 50

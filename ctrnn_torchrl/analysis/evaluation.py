@@ -1,0 +1,81 @@
+"""The evaluation protocol of the agents on POMDPs (PPO, SAC and their peers): noise-free episodes from seeded starts.
+
+Every evaluation of every agent, core and seed runs the same ``EVAL_EPISODES``
+episodes: episode ``j`` starts from the task's ``reset(seed=EVAL_SEED + j)``
+(for the swing-up: from rest), the policy acts
+deterministically (the distribution's mode), and the recurrent state is reset
+at the episode's start. The return is the task's own reward summed over the
+first episode of each env (to its ``done``).
+"""
+from __future__ import annotations
+
+import statistics
+from typing import Callable
+
+import torch
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.modules import set_recurrent_mode
+
+from ..envs.pomdp import SWINGUP, episode_steps, make_task_env
+from .metrics import is_balanced, trial_mask
+
+__all__ = ["EVAL_EPISODES", "EVAL_SEED", "evaluate_episodes", "evaluate_policy", "summarize_returns"]
+
+#: Gymnasium seed of the first evaluation episode: episode ``j`` starts from ``EVAL_SEED + j``.
+EVAL_SEED = 1_000_000
+#: Noise-free episodes per evaluation.
+EVAL_EPISODES = 20
+
+
+def evaluate_episodes(env: EnvBase, policy: Callable, steps: int, *, swingup: bool = False, reset_kwargs=None) -> dict:
+    """Runs ``policy`` noise-free on the batched ``env`` for ``steps`` steps and scores the first episode of each env.
+
+    ``env`` is batched ``(episodes,)``, with the policy's primers appended so
+    that the recurrent state is zeroed at the reset; the rollout starts from
+    ``env.reset(**reset_kwargs)`` (e.g. ``seed=[...]``, one Gymnasium seed per env);
+    ``steps`` is the task's episode length. An env whose episode ends early is
+    reset and runs on, outside the scored episode.
+
+    Returns:
+        ``{"returns": [...], "lengths": [...]}`` per env (the task's own reward),
+        and with ``swingup=True`` also ``"balanced"``
+        (:func:`~ctrnn_torchrl.analysis.metrics.is_balanced` on ``("next", "truth", "theta")``).
+    """
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
+        start = env.reset(**(reset_kwargs or {}))
+        rollout = env.rollout(steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False)
+    done = rollout["next", "done"].squeeze(-1)
+    mask = trial_mask(done)
+    returns = (rollout["next", "reward"].squeeze(-1) * mask).sum(-1)
+    out = {"returns": returns.tolist(), "lengths": mask.sum(-1).tolist()}
+    if swingup:
+        theta = rollout["next", "truth", "theta"].squeeze(-1)
+        terminated = rollout["next", "terminated"].squeeze(-1)
+        out["balanced"] = is_balanced(theta, mask, terminated).tolist()
+    return out
+
+
+def summarize_returns(frames: int, returns: list[float]) -> dict:
+    """One evaluation point as ``metrics.json`` holds it: ``{"frames", "return_mean", "return_std"}`` (population std)."""
+    return {"frames": int(frames), "return_mean": statistics.fmean(returns), "return_std": statistics.pstdev(returns)}
+
+
+def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transforms=(),
+                    episodes: int = EVAL_EPISODES) -> dict:
+    """The protocol on ``task``: ``episodes`` noise-free episodes of ``policy``, episode ``j`` from ``reset(seed=EVAL_SEED + j)``.
+
+    The env is :func:`~ctrnn_torchrl.envs.pomdp.make_task_env` (``hide`` removed),
+    then ``transforms`` (e.g. a frozen copy of the training observation
+    normalisation) and the policy's ``primers`` (which zero the recurrent state
+    at the reset). A Gymnasium task's episode ``j`` starts where
+    ``gymnasium.make(task).reset(seed=EVAL_SEED + j)`` starts (a peer outside
+    TorchRL can start there too); the swing-up starts from rest. Returns
+    :func:`evaluate_episodes`' dict.
+    """
+    env = make_task_env(task, episodes, hide=hide)
+    for t in list(transforms) + list(primers):
+        env.append_transform(t)
+    seeds = None if task == SWINGUP else {"seed": [EVAL_SEED + j for j in range(episodes)]}
+    out = evaluate_episodes(env, policy, episode_steps(task), swingup=task == SWINGUP, reset_kwargs=seeds)
+    env.close()
+    return out

@@ -1,0 +1,197 @@
+"""The tasks of the PPO and SAC recipes as TorchRL envs: a Gymnasium id with entries hidden, or the swing-up; and their normalisations.
+
+``make_task_env("Pendulum-v1", 4, hide=[2], seed=0)`` and
+``make_task_env("swingup", 16, seed=0)`` build the same kind of batched env
+(``"observation"``, ``"is_init"``, ``"step_count"``, the task's own
+``"episode_reward"``), so that an agent's code does not depend on the task.
+:class:`DiscountedReturnScaling` and :class:`gSDEResample` are the two pieces
+of rl-baselines3-zoo's PPO settings that TorchRL has no transform for
+(observation normalisation is TorchRL's :class:`~torchrl.envs.VecNormV2`).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import RewardSum, Transform, TransformedEnv
+
+from .gym import gym_spec, make_gym_env
+from .pendulum import make_swingup_env
+
+__all__ = ["SWINGUP", "DiscountedReturnScaling", "check_hide", "episode_steps", "gSDEResample", "make_task_env"]
+
+#: The task name of the paper's swing-up from the angle alone (120-step trials from rest).
+SWINGUP = "swingup"
+
+
+def check_hide(env_id: str, hide: Sequence[int]) -> list[int]:
+    """``hide`` checked against ``env_id``'s observation: distinct in-range indices that leave one entry visible.
+
+    Raises ``ValueError`` naming the index and the observation's size, before any env is stepped.
+
+    Examples:
+        >>> check_hide("CartPole-v1", [1, 3])
+        [1, 3]
+        >>> check_hide("Pendulum-v1", [99])
+        Traceback (most recent call last):
+        ...
+        ValueError: hide: index 99 is outside Pendulum-v1's observation of 3 entries (valid: -3..2).
+    """
+    import gymnasium
+
+    spec = gym_spec(env_id)
+    env = gymnasium.make(spec.id)
+    shape = env.observation_space.shape
+    env.close()
+    if shape is None or len(shape) != 1:
+        raise ValueError(f"{spec.id}: needs a one-dimensional box observation, got shape {shape}.")
+    n = shape[0]
+    hide = [int(i) for i in hide]
+    for i in hide:
+        if not -n <= i < n:
+            raise ValueError(f"hide: index {i} is outside {spec.id}'s observation of {n} entries (valid: {-n}..{n - 1}).")
+    if len({i % n for i in hide}) != len(hide):
+        raise ValueError(f"hide: an entry is named twice in {hide}.")
+    if len(hide) >= n:
+        raise ValueError(f"hide: {hide} hides every entry of {spec.id}'s observation of {n} entries.")
+    return hide
+
+
+def episode_steps(task: str) -> int:
+    """The task's episode length: its time limit (the swing-up: 120 steps)."""
+    if task == SWINGUP:
+        return 120
+    return gym_spec(task).max_episode_steps or 1000
+
+
+def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: int | None = None) -> TransformedEnv:
+    """``num_envs`` copies of ``task`` as one env of batch ``(num_envs,)``, env ``k`` seeded ``seed + k``.
+
+    ``task`` is :data:`SWINGUP` (:func:`~ctrnn_torchrl.envs.make_swingup_env`:
+    the angle alone in ``[0, 1]``, reward in ``[0, 1]``, the truth under
+    ``("truth", ...)``) or a Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env`
+    with the entries ``hide`` removed, on the task's own scales). Both end with
+    ``RewardSum`` (``"episode_reward"``, the task's own reward).
+
+    Examples:
+        >>> env = make_task_env("Pendulum-v1", 2, hide=[2], seed=0)
+        >>> env.observation_spec["observation"].shape, "episode_reward" in env.observation_spec.keys()
+        (torch.Size([2, 2]), True)
+        >>> make_task_env("swingup", 3, seed=0).observation_spec["observation"].shape
+        torch.Size([3, 1])
+    """
+    if task == SWINGUP:
+        if hide:
+            raise ValueError("hide: the swing-up observes the angle alone already.")
+        env = make_swingup_env(num_envs)
+        if seed is not None:
+            env.set_seed(seed)
+    else:
+        env = make_gym_env(task, num_envs, hide=list(hide), seeds=seed)
+    if "episode_reward" not in env.observation_spec.keys():
+        env.append_transform(RewardSum())
+    return env
+
+
+class DiscountedReturnScaling(Transform):
+    """Divides the reward by the running std of the discounted return, as Stable-Baselines3's ``VecNormalize`` does.
+
+    Per env it keeps ``R <- gamma R + r`` (zeroed where an episode ends), folds
+    the batch of ``R`` into running moments (all envs, all steps weighed alike),
+    and writes ``clip(r / sqrt(var(R) + eps), -clip, clip)``. The reward is
+    scaled, not centred: a task that pays for survival (CartPole) keeps its sign.
+    The statistics live in buffers (``state_dict``); :meth:`freeze` stops their updates.
+
+    Args:
+        gamma: the discount of the return (the agent's).
+        eps: added to the variance. Defaults to ``1e-8``.
+        clip: the bound of the scaled reward. Defaults to ``10``.
+        in_key: the reward key. Defaults to ``"reward"``.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"), DiscountedReturnScaling(gamma=0.98))
+        >>> rollout = env.rollout(10)
+        >>> bool((rollout["next", "reward"] > 0).all() and (rollout["next", "reward"] < 1).all())
+        True
+    """
+
+    def __init__(self, gamma: float, *, eps: float = 1e-8, clip: float = 10.0, in_key="reward"):
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}.")
+        super().__init__(in_keys=[in_key], out_keys=[in_key])
+        self.gamma, self.eps, self.clip = float(gamma), float(eps), float(clip)
+        self.frozen = False
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("var", torch.ones((), dtype=torch.float64))
+        self.returns: torch.Tensor | None = None
+
+    def freeze(self) -> "DiscountedReturnScaling":
+        self.frozen = True
+        return self
+
+    def _update(self, x: torch.Tensor) -> None:
+        x = x.to(torch.float64).flatten()
+        n, mean, var = x.numel(), x.mean(), x.var(unbiased=False)
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = self.var * self.count + var * n + delta.pow(2) * self.count * n / total
+        self.mean.copy_(self.mean + delta * n / total)
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.in_keys[0]
+        reward = next_tensordict.get(key)
+        if self.returns is None or self.returns.shape != reward.shape:
+            self.returns = torch.zeros_like(reward, dtype=torch.float64)
+        self.returns = self.returns * self.gamma + reward.to(torch.float64)
+        if not self.frozen:
+            self._update(self.returns)
+        scaled = (reward / (self.var + self.eps).sqrt().to(reward.dtype)).clamp(-self.clip, self.clip)
+        next_tensordict.set(key, scaled)
+        done = next_tensordict.get("done", None)
+        if done is not None:
+            self.returns = torch.where(done.reshape(self.returns.shape), torch.zeros_like(self.returns), self.returns)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("DiscountedReturnScaling scales rewards in an env (a running return); it has no offline use.")
+
+
+class gSDEResample(Transform):
+    """Redraws the gSDE noise matrix every ``every`` steps of an episode (Stable-Baselines3's ``sde_sample_freq``).
+
+    TorchRL's :class:`~torchrl.envs.gSDENoise` primer draws the noise matrix
+    ``"_eps_gSDE"`` of a :class:`~torchrl.modules.gSDEModule` at each reset;
+    appended after it (and after a :class:`~torchrl.envs.StepCounter`), this
+    transform also draws a new one wherever ``step_count`` is a multiple of ``every``.
+
+    Args:
+        every: steps between draws.
+        noise_key: the noise key. Defaults to ``"_eps_gSDE"``.
+    """
+
+    def __init__(self, every: int, noise_key="_eps_gSDE"):
+        if not isinstance(every, int) or isinstance(every, bool) or every < 1:
+            raise ValueError(f"every must be an integer >= 1, got {every!r}.")
+        super().__init__(in_keys=[noise_key], out_keys=[noise_key])
+        self.every = every
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.in_keys[0]
+        eps = next_tensordict.get(key, None)
+        if eps is None:
+            eps = tensordict.get(key)
+        count = next_tensordict.get("step_count")
+        redraw = (count % self.every == 0).reshape(count.shape[:-1] + (1,) * (eps.ndim - count.ndim + 1))
+        next_tensordict.set(key, torch.where(redraw, torch.randn_like(eps), eps))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset

@@ -1,0 +1,67 @@
+"""The sb3 peer (benchmarks/peers.py): the same starts as the recipe's evaluation, and the fields the report reads."""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from ctrnn_torchrl.analysis.agents import load_runs
+from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+from ctrnn_torchrl.envs.pomdp import make_task_env
+from ctrnn_torchrl.recipes import ppo_pomdp as ppo
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("peers", ROOT / "benchmarks" / "peers.py")
+peers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(peers)
+
+
+@pytest.mark.parametrize("task", ["Pendulum-v1", "CartPole-v1", "MountainCarContinuous-v0"])
+def test_the_peer_and_the_recipe_evaluate_from_identical_starts(task):
+    hide = peers.HIDDEN[task]
+    # the recipe's evaluation, through a policy that records what it observes first
+    zero = make_task_env(task, 3, hide=hide).action_spec.zero()
+    seen = []
+
+    def policy(td):
+        seen.append(td["observation"].clone())
+        return td.set("action", zero.clone())
+
+    evaluate_policy(task, policy, hide=hide, episodes=3)
+    recipe = seen[0]
+    peer = torch.stack([torch.as_tensor(peers.make_eval_env(task, hide, j)[1]) for j in range(3)]).to(recipe.dtype)
+    assert peer.shape == recipe.shape == (3, {"Pendulum-v1": 2, "CartPole-v1": 2, "MountainCarContinuous-v0": 1}[task])
+    torch.testing.assert_close(peer, recipe, rtol=0, atol=0)
+    assert not torch.equal(recipe[0], recipe[1])  # the episodes start apart
+
+
+def test_without_sb3_the_peer_says_how_to_install_it(monkeypatch, capsys, tmp_path):
+    monkeypatch.setitem(__import__("sys").modules, "sb3_contrib", None)
+    assert peers.main(["--out", str(tmp_path / "p")]) == 0
+    assert capsys.readouterr().err.strip() == peers.HINT
+    assert not (tmp_path / "p").exists()
+
+
+def test_the_peer_writes_the_fields_the_report_reads_beside_the_recipe(tmp_path):
+    pytest.importorskip("sb3_contrib")
+    # one rl-zoo batch of CartPole (8 envs x 32 steps, 20 epochs), evaluated on 2 episodes
+    assert peers.main(["--env-id", "CartPole-v1", "--seeds", "0", "--frames", "256", "--evals", "1",
+                       "--eval-episodes", "2", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / peers.CORE / "seed0" / "metrics.json").read_text())
+    assert m["core"] == peers.CORE and m["task"] == "CartPole-v1" and m["hidden"] == [1, 3] and m["frames"] == 256
+    assert m["final_eval_return"] == m["evals"][-1]["return_mean"] and m["final_eval_episodes"] == 2
+    assert 1 <= m["final_eval_return"] <= 500 and m["steps_per_s"] > 0 and m["core_parameters"] > 0
+    assert ppo.main(["--env-id", "CartPole-v1", "--core", "gru", "--num-envs", "2", "--steps", "64", "--batch-size", "64",
+                     "--seq-len", "32", "--frames", "128", "--epochs", "1", "--evals", "1", "--eval-episodes", "2",
+                     "--hidden", "8", "--head", "8", "--out", str(tmp_path)]) == 0
+    assert list(load_runs(tmp_path)) == [peers.CORE, "gru"]
+    summary = (tmp_path / "summary.md").read_text()
+    assert f"| {peers.CORE} | 1 |" in summary and "| gru | 1 |" in summary
+
+
+def test_bad_flags_exit_2():
+    for argv in (["--env-id", "Acrobot-v1"], ["--env-id", "NoSuch-v0"], ["--seeds", "1,1"], ["--frames", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            peers.parse_args(argv)
+        assert exc.value.code == 2
