@@ -61,7 +61,7 @@ def summarize_returns(frames: int, returns: list[float]) -> dict:
 
 
 def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transforms=(),
-                    episodes: int = EVAL_EPISODES) -> dict:
+                    episodes: int = EVAL_EPISODES, full_observation: bool = False) -> dict:
     """The protocol on ``task``: ``episodes`` noise-free episodes of ``policy``, episode ``j`` from ``reset(seed=EVAL_SEED + j)``.
 
     The env is :func:`~ctrnn_torchrl.envs.pomdp.make_task_env` (``hide`` removed),
@@ -69,10 +69,11 @@ def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transfo
     normalisation) and the policy's ``primers`` (which zero the recurrent state
     at the reset). A Gymnasium task's episode ``j`` starts where
     ``gymnasium.make(task).reset(seed=EVAL_SEED + j)`` starts (a peer outside
-    TorchRL can start there too); the swing-up starts from rest. Returns
+    TorchRL can start there too); the swing-up starts from rest (``full_observation``:
+    with the speed observed). Returns
     :func:`evaluate_episodes`' dict.
     """
-    env = make_task_env(task, episodes, hide=hide)
+    env = make_task_env(task, episodes, hide=hide, full_observation=full_observation)
     for t in list(transforms) + list(primers):
         env.append_transform(t)
     seeds = None if task == SWINGUP else {"seed": [EVAL_SEED + j for j in range(episodes)]}

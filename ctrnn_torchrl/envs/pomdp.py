@@ -65,12 +65,14 @@ def episode_steps(task: str) -> int:
     return gym_spec(task).max_episode_steps or 1000
 
 
-def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: int | None = None) -> TransformedEnv:
+def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: int | None = None,
+                  full_observation: bool = False) -> TransformedEnv:
     """``num_envs`` copies of ``task`` as one env of batch ``(num_envs,)``, env ``k`` seeded ``seed + k``.
 
     ``task`` is :data:`SWINGUP` (:func:`~ctrnn_torchrl.envs.make_swingup_env`:
     the angle alone in ``[0, 1]``, reward in ``[0, 1]``, the truth under
-    ``("truth", ...)``) or a Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env`
+    ``("truth", ...)``; with ``full_observation`` the speed too, the fully
+    observed reference) or a Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env`
     with the entries ``hide`` removed, on the task's own scales). Both end with
     ``RewardSum`` (``"episode_reward"``, the task's own reward).
 
@@ -84,7 +86,7 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
     if task == SWINGUP:
         if hide:
             raise ValueError("hide: the swing-up observes the angle alone already.")
-        env = make_swingup_env(num_envs)
+        env = make_swingup_env(num_envs, full_observation=full_observation)
         if seed is not None:
             env.set_seed(seed)
     else:

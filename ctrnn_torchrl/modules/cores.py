@@ -13,15 +13,17 @@ import math
 from typing import Sequence
 
 import torch
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.modules import GRUModule, LSTMModule
 
 from .ctrnn import CTRNNModule
 
-__all__ = ["CORES", "CTRNN_DEFAULTS", "core_parameters", "init_ctrnn", "make_core"]
+__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "core_parameters", "init_ctrnn", "make_core"]
 
-#: The kinds :func:`make_core` builds.
+#: The recurrent kinds :func:`make_core` builds.
 CORES = ("ctrnn", "gru", "lstm")
+#: All kinds: the recurrent cores and ``"mlp"``, a memoryless layer (the fully observed reference).
+KINDS = CORES + ("mlp",)
 
 #: The CTRNN's settings as a memory (``make_core(..., ctrnn=...)`` overrides them): tau in control
 #: steps (one value, or one per unit), learnt or not, the gain psi of Eq. 9, and the init gain of
@@ -47,10 +49,11 @@ def make_core(
     leaky output units, all fed back through a hidden layer of ``hidden_size``
     sigmoid units and no context units (``CTRNNModule(input_size, H, 0, H,
     feedback=range(H))``), with the settings :data:`CTRNN_DEFAULTS` updated by
-    ``ctrnn``; it runs sequences in its fused BPTT (``fused=True``).
+    ``ctrnn``; it runs sequences in its fused BPTT (``fused=True``);
+    ``"mlp"``: no memory, ``Linear(input_size, H)`` and a ReLU (no state, no primer).
 
     Args:
-        kind: one of :data:`CORES`.
+        kind: one of :data:`KINDS`.
         input_size: the size of ``in_key``'s last dim.
         hidden_size: recurrent units.
 
@@ -67,12 +70,14 @@ def make_core(
         >>> make_core("lstm", 2, 8, prefix="critic").out_keys
         ['critic_embed', ('next', 'critic_h'), ('next', 'critic_c')]
     """
-    if kind not in CORES:
-        raise ValueError(f"kind must be one of {', '.join(CORES)}, got {kind!r}.")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}.")
     if ctrnn and kind != "ctrnn":
         raise ValueError(f"ctrnn settings apply to kind='ctrnn' only, got kind={kind!r}.")
     out_key = f"{prefix}_embed" if out_key is None else out_key
     h = hidden_size
+    if kind == "mlp":
+        return TensorDictModule(torch.nn.Sequential(torch.nn.Linear(input_size, h), torch.nn.ReLU()), [in_key], [out_key])
     if kind == "gru":
         return GRUModule(input_size=input_size, hidden_size=h, in_keys=[in_key, f"{prefix}_state", "is_init"],
                          out_keys=[out_key, ("next", f"{prefix}_state")])

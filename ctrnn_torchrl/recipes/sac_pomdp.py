@@ -1,0 +1,347 @@
+"""TorchRL's SAC with a recurrent memory (CTRNN, GRU, LSTM; or an MLP on the full observation), trained on replayed sequences.
+
+The actor and each of the twin critics have a core of their own; the replay
+buffer holds the collected steps in order and a :class:`~torchrl.data.SliceSampler`
+draws ``--slices`` slices of ``--slice-len`` steps that never cross an episode's
+end::
+
+    env (one task, entries hidden) + the actor core's primer -> Collector (--frames-per-batch)
+    -> TensorDictReplayBuffer(LazyTensorStorage, SliceSampler(slice_len))
+    -> per collected step, --utd updates: a batch of slices [slices, L] -> SACLoss in recurrent mode
+       (twin Q, target critics by SoftUpdate, learnt entropy coefficient) on steps >= --burn-in
+
+Every core of every network starts each slice from the zero state: the
+sampler marks its first step ``"is_init"`` (and the recipe the first step of
+its ``"next"`` half), and the first ``--burn-in`` steps only warm the state —
+their loss terms are masked out. Stored states are not used: the critics never
+act, so they have none, and the actor's are those of an older policy.
+
+Evaluation (:mod:`ctrnn_torchrl.analysis.evaluation`): ``--eval-episodes``
+noise-free episodes of the deterministic action from the seeded starts, the
+state reset at each start, at ``--evals`` points; for the swing-up also the
+balance test after every trial and the 20 s robust test at the end.
+
+    python recipes/sac_pomdp.py --env swingup --core ctrnn --seeds 0-4 --frames 96000 --out runs/sac_swingup
+    python recipes/sac_pomdp.py --env swingup --core mlp --full-observation --out runs/sac_swingup
+    python recipes/sac_pomdp.py --env-id Pendulum-v1 --core ctrnn gru lstm --frames 50000 --out runs/sac_pendulum
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SliceSampler
+from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, TanhNormal, set_recurrent_mode
+from torchrl.modules.utils import get_primers_from_module
+from torchrl.objectives import SoftUpdate
+from torchrl.record.loggers import CSVLogger
+
+from ..analysis.agents import report
+from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
+from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
+from ..envs import gym_spec, make_swingup_env
+from ..envs.pomdp import SWINGUP, check_hide, make_task_env
+from ..learners.cli import parse_ints
+from ..modules.cores import KINDS, core_parameters, make_core
+from ..objectives.recurrent_sac import RecurrentSACLoss
+from .ppo_pomdp import DEFAULT_HIDE, parse_set
+
+__all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
+
+#: Settings per task. frames_per_batch: steps collected between rounds of updates (the swing-up: one
+#: 6 s trial); utd: updates per collected step; slices x slice_len: the steps of one update's batch.
+TASK_DEFAULTS = {
+    SWINGUP: dict(frames_per_batch=120, init_random_frames=2400, slices=16, slice_len=40, burn_in=10, utd=0.5,
+                  lr=1e-3, gamma=0.98, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800),
+    "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=16, slice_len=40, burn_in=10, utd=0.5,
+                        lr=1e-3, gamma=0.98, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
+}
+GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=16, slice_len=40, burn_in=10, utd=0.5,
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--report", type=Path, metavar="OUT", help="only rebuild OUT/summary.md and OUT/learning_curve.png")
+    p.add_argument("--core", nargs="+", default=["ctrnn"], help=f"memory: {', '.join(KINDS)} (mlp: none)")
+    p.add_argument("--env", choices=("gym", SWINGUP), default="gym",
+                   help="gym: a Gymnasium id (--env-id); swingup: the paper's task from the angle alone")
+    p.add_argument("--env-id", default="Pendulum-v1", help="Gymnasium id, or module:EnvId (default Pendulum-v1)")
+    p.add_argument("--hide", type=parse_ints, default=None, help="observation entries to hide (default: the velocities)")
+    p.add_argument("--full-observation", action="store_true",
+                   help="the swing-up with theta_dot observed, Gymnasium tasks with nothing hidden (the fully observed bar)")
+    p.add_argument("--seeds", type=parse_ints, default=[0], help="seeds, e.g. 0-4 (default 0)")
+    p.add_argument("--frames", type=int, default=96_000, help="environment steps per run (default 96000: 800 trials)")
+    p.add_argument("--out", type=Path, default=Path("runs/sac_pomdp"), help="output folder")
+    p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
+                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4")
+    for name, kind, text in (
+        ("hidden", int, "units of each core"), ("head", int, "units of each of the two hidden layers of the heads"),
+        ("frames-per-batch", int, "steps collected between rounds of updates"),
+        ("init-random-frames", int, "steps of uniformly random actions first"),
+        ("slices", int, "slices per update"), ("slice-len", int, "steps per slice (L)"),
+        ("burn-in", int, "first steps of a slice that only warm the state (B < L)"),
+        ("utd", float, "updates per collected step"), ("lr", float, "Adam learning rate (actor, critics, alpha)"),
+        ("gamma", float, "discount"), ("tau", float, "target critics' soft-update rate"),
+        ("buffer", int, "replay capacity in steps"), ("eval-every", int, "steps between evaluations"),
+    ):
+        p.add_argument(f"--{name}", type=kind, default=None, help=f"{text} (default: the task's)")
+    p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
+                   help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parses and checks the flags; every error is an argparse error (exit 2) before any folder is made."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.report is not None:
+        parser.error("--report takes one folder and no other flag: --report OUT")
+    bad = [c for c in args.core if c not in KINDS]
+    if bad or len(set(args.core)) != len(args.core):
+        parser.error(f"--core: expected distinct names among {', '.join(KINDS)}, got {' '.join(args.core)}")
+    if len(set(args.seeds)) != len(args.seeds):
+        parser.error(f"--seeds: a seed is given twice: {args.seeds}")
+    if args.env == SWINGUP:
+        if args.hide:
+            parser.error("--hide: the swing-up observes the angle alone already; --hide is for --env gym")
+        args.task, args.hide = SWINGUP, []
+    else:
+        try:
+            args.task = gym_spec(args.env_id).id
+            hide = [] if args.full_observation else (DEFAULT_HIDE.get(args.task, []) if args.hide is None else args.hide)
+            args.hide = check_hide(args.task, hide) if hide else []
+        except ValueError as err:
+            parser.error(f"--{'hide' if str(err).startswith('hide') else 'env-id'}: {err}")
+        if args.full_observation and args.hide:
+            parser.error("--full-observation hides nothing: drop --hide")
+    for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    for name in ("frames", "hidden", "head", "frames_per_batch", "slices", "slice_len", "buffer", "eval_every",
+                 "eval_episodes"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0 <= args.burn_in < args.slice_len:
+        parser.error(f"--burn-in must lie in [0, --slice-len {args.slice_len}), got {args.burn_in}")
+    if args.init_random_frames < 0 or not (args.utd > 0 and math.isfinite(args.utd)) or not args.lr > 0:
+        parser.error("--init-random-frames must be >= 0, --utd and --lr > 0")
+    if not 0 <= args.gamma <= 1 or not 0 < args.tau <= 1:
+        parser.error("--gamma must lie in [0, 1] and --tau in (0, 1]")
+    if args.buffer < args.slices * args.slice_len:
+        parser.error(f"--buffer {args.buffer} must hold one batch of --slices x --slice-len steps")
+    try:
+        args.ctrnn = parse_set(args.set, args.hidden)
+    except ValueError as err:
+        parser.error(f"--set: {err}")
+    return args
+
+
+# ----------------------------------------------------------------------------- agent
+
+
+class QHead(nn.Module):
+    """``Q(embed, action)``: two hidden layers of ``units`` (ReLU) on the core's features and the action."""
+
+    def __init__(self, n_embed: int, n_action: int, units: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(n_embed + n_action, units), nn.ReLU(), nn.Linear(units, units), nn.ReLU(),
+                                 nn.Linear(units, 1))
+
+    def forward(self, embed: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([embed, action], -1))
+
+
+def make_agent(kind: str, args, env) -> dict:
+    """The policy (actor core + head, which collects), the loss's heads over features, and the two cores.
+
+    The actor is a ``TanhNormal`` over the action box; the twin Q heads (SACLoss
+    makes the pair and their targets) share one critic core.
+    """
+    obs_size = env.observation_spec_unbatched["observation"].shape[-1]
+    spec = env.action_spec_unbatched
+    if not isinstance(spec, Bounded):
+        raise ValueError(f"{args.task}: SAC here needs a box action, got {spec}")
+    ctrnn = args.ctrnn if kind == "ctrnn" else None
+    actor_core = make_core(kind, obs_size, args.hidden, prefix="actor", ctrnn=ctrnn)
+    critic_core = make_core(kind, obs_size, args.hidden, prefix="q", ctrnn=ctrnn)
+    n = spec.shape[-1]
+    head = TensorDictModule(
+        nn.Sequential(nn.Linear(args.hidden, args.head), nn.ReLU(), nn.Linear(args.head, args.head), nn.ReLU(),
+                      nn.Linear(args.head, 2 * n), NormalParamExtractor()), ["actor_embed"], ["loc", "scale"])
+
+    def actor(*modules):
+        return ProbabilisticActor(TensorDictSequential(*modules), in_keys=["loc", "scale"], spec=spec,
+                                  distribution_class=TanhNormal,
+                                  distribution_kwargs={"low": spec.space.low, "high": spec.space.high})
+
+    qvalue = TensorDictModule(QHead(args.hidden, n, args.head), ["q_embed", "action"], ["state_action_value"])
+    return {"policy": actor(actor_core, head), "actor_head": actor(head), "qvalue": qvalue,
+            "actor_core": actor_core, "critic_core": critic_core, "cores": [actor_core, critic_core]}
+
+
+def primers(module) -> list:
+    """The recurrent state's primers of ``module``'s cores (none for an MLP)."""
+    primer = get_primers_from_module(module, warn=False)
+    return [] if primer is None else [primer]
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def update(loss_fn, optims, updater, batch) -> dict:
+    """One SAC step on a batch of slices ``[S, L]`` (the loss masks the burn-in); then the targets' soft update."""
+    out = loss_fn(batch)
+    losses = {k: out[k] for k in ("loss_actor", "loss_qvalue", "loss_alpha")}
+    for opt in optims:
+        opt.zero_grad()
+    sum(losses.values()).backward()
+    for opt in optims:
+        opt.step()
+    updater.step()
+    return {k: v.detach() for k, v in losses.items()}
+
+
+def robust_test(actor, full_observation: bool = False) -> bool:
+    """The swing-up's 20 s test: noise-free from rest, the last 15 s within 10 degrees of upright (``docs/readings.md``)."""
+    env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation)
+    for p in primers(actor):
+        env.append_transform(p)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
+        roll = env.rollout(ROBUST_STEPS, actor)
+    theta = roll["next", "truth", "theta"].squeeze(-1)
+    if theta.shape[-1] < ROBUST_STEPS:  # over-rotated
+        return False
+    mask = trial_mask(roll["next", "done"].squeeze(-1))
+    return bool(is_balanced(theta, mask, roll["next", "terminated"].squeeze(-1), last=ROBUST_LAST)[0])
+
+
+def train(args, kind: str, seed: int, out: Path) -> dict:
+    """One SAC run of memory ``kind`` with ``seed``; writes ``out/metrics.json`` and ``out/logs``; returns the metrics."""
+    torch.manual_seed(seed)
+    full = args.full_observation and args.task == SWINGUP
+    env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, full_observation=full)
+    agent = make_agent(kind, args, env)
+    actor = agent["policy"]
+    for p in primers(actor):
+        env.append_transform(p)
+    loss_fn = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
+                               critic_core=agent["critic_core"], burn_in=args.burn_in, num_qvalue_nets=2,
+                               loss_function="l2", alpha_init=1.0)
+    loss_fn.make_value_estimator(gamma=args.gamma)
+    updater = SoftUpdate(loss_fn, tau=args.tau)
+    actor_params = list(loss_fn.actor_network_params.values(True, True)) + list(loss_fn.actor_core.parameters())
+    critic_params = list(loss_fn.qvalue_network_params.values(True, True)) + list(loss_fn.critic_core_params.values(True, True))
+    optims = [torch.optim.Adam(actor_params, lr=args.lr), torch.optim.Adam(critic_params, lr=args.lr),
+              torch.optim.Adam([loss_fn.log_alpha], lr=args.lr)]
+    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=True)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer), sampler=sampler,
+                                    batch_size=args.slices * args.slice_len)
+    batches = -(-args.frames // args.frames_per_batch)
+    collector = Collector(env, actor, frames_per_batch=args.frames_per_batch,
+                          total_frames=batches * args.frames_per_batch, init_random_frames=args.init_random_frames)
+    logger = CSVLogger(exp_name="sac", log_dir=str(out / "logs"))
+    evals, balances, first_balance, frames, updates, debt = [], [], None, 0, 0, 0.0
+    clock = {"collect": 0.0, "train": 0.0, "eval": 0.0}
+    next_eval = args.eval_every
+
+    def evaluate(episodes: int) -> dict:
+        return evaluate_policy(args.task, actor, hide=args.hide, primers=primers(actor), episodes=episodes,
+                               **({"full_observation": True} if full else {}))
+
+    t_start = t_collect = time.perf_counter()
+    for batch in collector:
+        t0 = time.perf_counter()
+        clock["collect"] += t0 - t_collect
+        frames += batch.numel()
+        buffer.extend(batch.reshape(-1))
+        stats = []
+        if frames >= args.init_random_frames and len(buffer) >= args.slices * args.slice_len:
+            debt += args.utd * batch.numel()
+            while debt >= 1:
+                sample = buffer.sample().reshape(args.slices, args.slice_len)
+                stats.append(update(loss_fn, optims, updater, sample))
+                debt -= 1
+                updates += 1
+        t1 = time.perf_counter()
+        clock["train"] += t1 - t0
+        if stats:
+            for key in stats[0]:
+                logger.log_scalar(key, torch.stack([s[key] for s in stats]).mean().item(), step=frames)
+            logger.log_scalar("alpha", loss_fn.log_alpha.exp().item(), step=frames)
+        done = batch["next", "done"].squeeze(-1)
+        if done.any():
+            logger.log_scalar("train_episode_return", batch["next", "episode_reward"][done].mean().item(), step=frames)
+        if args.task == SWINGUP and frames >= args.init_random_frames:
+            trial = evaluate(1)
+            balances.append({"frames": frames, "return": trial["returns"][0], "balanced": bool(trial["balanced"][0])})
+            if trial["balanced"][0] and first_balance is None:
+                first_balance = frames
+                print(f"{kind} seed {seed}: first balance at trial {frames // 120} ({frames} steps)",
+                      file=sys.stderr, flush=True)
+        if frames >= next_eval or frames >= batches * args.frames_per_batch:
+            evals.append(summarize_returns(frames, evaluate(args.eval_episodes)["returns"]))
+            logger.log_scalar("eval_return", evals[-1]["return_mean"], step=frames)
+            print(f"{kind} seed {seed}: {frames} frames, eval return {evals[-1]['return_mean']:.1f} "
+                  f"± {evals[-1]['return_std']:.1f} ({updates} updates, "
+                  f"{frames / (clock['collect'] + clock['train']):.0f} steps/s)", file=sys.stderr, flush=True)
+            next_eval += args.eval_every
+        t_collect = time.perf_counter()
+        clock["eval"] += t_collect - t1
+    collector.shutdown()
+    metrics = {
+        "core": kind, "seed": seed, "task": args.task, "hidden": args.hide, "frames": frames, "updates": updates,
+        "full_observation": bool(args.full_observation),
+        "final_eval_return": evals[-1]["return_mean"], "final_eval_std": evals[-1]["return_std"],
+        "final_eval_episodes": args.eval_episodes, "evals": evals,
+        "steps_per_s": frames / (clock["collect"] + clock["train"]), "wall_s": time.perf_counter() - t_start,
+        "collect_s": clock["collect"], "train_s": clock["train"], "eval_s": clock["eval"],
+        "s_per_1k_steps": 1000 * (clock["collect"] + clock["train"]) / frames,
+        "core_parameters": core_parameters(agent["cores"]),
+        "parameters": sum(p.numel() for p in actor_params + critic_params),
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+                     if k not in ("core", "seeds", "out", "set", "report")},
+    }
+    if args.task == SWINGUP:
+        metrics["first_balance_steps"] = first_balance
+        metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
+        metrics["first_balance_trials"] = metrics["first_balance_trial"]
+        metrics["robust_balance"] = robust_test(actor, full)
+        metrics["balance_checks"] = balances
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: train every ``--core`` x ``--seeds``, or ``--report OUT`` alone."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--report"]:
+        if len(argv) != 2:
+            build_parser().error("--report takes one folder and no other flag: --report OUT")
+        try:
+            print(report(Path(argv[1]), title="SAC"))
+        except FileNotFoundError as err:
+            build_parser().error(f"--report: {err}")
+        return 0
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    for kind in args.core:
+        for seed in args.seeds:
+            out = args.out / kind / f"seed{seed}"
+            out.mkdir(parents=True, exist_ok=True)
+            train(args, kind, seed, out)
+    print(report(args.out, title="SAC"))
+    return 0

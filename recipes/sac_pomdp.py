@@ -1,0 +1,5 @@
+"""TorchRL's SAC with a recurrent memory (CTRNN, GRU, LSTM) on POMDPs: ``ctrnn_torchrl.recipes.sac_pomdp`` (``--help``)."""
+from ctrnn_torchrl.recipes.sac_pomdp import main
+
+if __name__ == "__main__":
+    raise SystemExit(main())
