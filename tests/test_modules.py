@@ -545,3 +545,106 @@ def test_ctrnn_module_fused_matches_the_autograd_scan():
     for (name, p), q in zip(plain.named_parameters(), fused.parameters()):
         assert p.grad.abs().sum() > 0, name
         torch.testing.assert_close(q.grad, p.grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
+# --------------------------------------------------------------------------- the GRU-style call
+
+
+def test_the_paper_form_draws_the_parameters_it_always_drew():
+    """``CTRNNModule(1, 10, 3, 3, feedback=(1, 2))``: the sizes, the feedback, the keys and the initial draws."""
+    module = paper_module()
+    cell = module.cell
+    assert (cell.input_size, cell.hidden_size, cell.context_size, cell.output_size) == (1, 10, 3, 3)
+    assert cell.feedback == (1, 2) and module.out_keys[1] == "ctrnn_context"
+    assert CTRNNModule(1, 10, 3, 3).cell.feedback == ()  # four sizes: no feedback unless named
+    torch.manual_seed(0)  # the draws, in their order: W_in, W_rec, b_H (1/sqrt(1 + 5)), W_out, b_out (1/sqrt(10))
+    b_h, b_o = 1 / math.sqrt(6), 1 / math.sqrt(10)
+    expected = [torch.empty(*shape).uniform_(-b, b) for shape, b in
+                [((1, 10), b_h), ((5, 10), b_h), ((10,), b_h), ((10, 6), b_o), ((6,), b_o)]]
+    for name, value in zip(["w_in", "w_rec", "b_hidden", "w_out", "b_out"], expected):
+        assert torch.equal(getattr(cell, name), value), name
+    assert cell.w_in.dtype == torch.float32 and cell.log_tau.dtype == torch.float32
+
+
+def test_the_shipped_policy_still_gives_its_20_s_return():
+    from ctrnn_torchrl import load_policy
+    from ctrnn_torchrl.envs import make_swingup_env, swingup_env_kwargs
+
+    policy = load_policy("docs/policies/swingup_seed13.pt")
+    env = make_swingup_env(max_steps=400, **swingup_env_kwargs(policy.metadata["config"]))
+    env.append_transform(policy[0].make_tensordict_primer())
+    assert round(float(env.rollout(400, policy)["next", "reward"].sum()), 4) == 353.6366
+
+
+def test_the_gru_style_call_makes_a_memory_keyed_as_a_gru_module():
+    from torchrl.modules import GRUModule
+
+    module = CTRNNModule(input_size=3, hidden_size=16, in_key="observation", out_key="embed")
+    gru = GRUModule(input_size=3, hidden_size=16, in_key="observation", out_key="embed")
+    cell = module.cell
+    # 16 leaky output units, no context, every output fed back through the hidden layer of 16
+    assert (cell.input_size, cell.hidden_size, cell.context_size, cell.output_size) == (3, 16, 0, 16)
+    assert cell.feedback == tuple(range(16)) and cell.w_rec.shape == (16, 16)
+    # the keys of a GRUModule but the state's name; no context key
+    assert module.in_keys == [k.replace("recurrent_state", STATE) for k in gru.in_keys]
+    assert module.out_keys == ["embed", ("next", STATE)] and gru.out_keys == ["embed", ("next", "recurrent_state")]
+    assert module.make_tensordict_primer().primers[STATE].shape == (16,)
+    # one step, then the whole sequence in recurrent mode: the same outputs
+    td = TensorDict({"observation": torch.rand(2, 5, 3), "is_init": torch.zeros(2, 5, 1, dtype=torch.bool)}, [2, 5])
+    td["is_init"][:, 0] = True
+    steps = []
+    for t in range(5):
+        step = td[:, t].clone()
+        if t:
+            step[STATE] = steps[-1]["next", STATE]
+        steps.append(module(step))
+    with set_recurrent_mode(True):
+        seq = module(td.clone())
+    torch.testing.assert_close(seq["embed"], torch.stack([s["embed"] for s in steps], 1), rtol=0, atol=1e-6)
+    # in_keys/out_keys as GRUModule's docs write them; the partial forms
+    module = CTRNNModule(input_size=3, hidden_size=16, in_keys=["observation", "rs"], out_keys=["embed", ("next", "rs")])
+    assert module.in_keys == ["observation", "rs", "is_init"] and module.make_tensordict_primer().primers["rs"].shape == (16,)
+    with_context = CTRNNModule(3, 16, context_size=4)
+    assert with_context.cell.output_size == 16 and with_context.cell.feedback == tuple(range(16))
+    assert with_context.out_keys[1] == "ctrnn_context"
+    narrow = CTRNNModule(3, 16, output_size=8, feedback=())
+    assert narrow.cell.output_size == 8 and narrow.cell.context_size == 0 and narrow.cell.feedback == ()
+
+
+def test_device_and_dtype_are_honoured_by_the_parameters_and_the_primer():
+    module = CTRNNModule(input_size=3, hidden_size=8, out_key="embed", dtype=torch.float64)
+    tensors = dict(module.named_parameters()) | dict(module.named_buffers())
+    assert tensors and all(t.dtype == torch.float64 for t in tensors.values()), {n: t.dtype for n, t in tensors.items()}
+    spec = module.make_tensordict_primer().primers[STATE]
+    assert spec.dtype == torch.float64
+    td = TensorDict({"observation": torch.rand(4, 3, dtype=torch.float64), "is_init": torch.ones(4, 1, dtype=torch.bool)}, [4])
+    assert module(td)["embed"].dtype == torch.float64
+    # the device: "meta" stands for an accelerator (no data, but every tensor made there)
+    meta = CTRNNModule(3, 8, device="meta", learn_tau=True)
+    tensors = dict(meta.named_parameters()) | dict(meta.named_buffers())
+    assert all(t.device.type == "meta" for t in tensors.values()), {n: t.device for n, t in tensors.items()}
+    assert meta.make_tensordict_primer().primers[STATE].device == torch.device("meta")
+    assert CTRNNModule(3, 8, device="cpu").cell.w_in.device == torch.device("cpu")
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"input_size": 3}, ValueError, "hidden_size must be an integer >= 1, got None"),
+    ({"hidden_size": 8}, ValueError, "input_size must be an integer >= 1, got None"),
+    ({"input_size": 3, "hidden_size": 8, "dtype": torch.int64}, ValueError, "dtype must be a floating torch.dtype"),
+    ({"input_size": 3, "hidden_size": 8, "dtype": "float64"}, ValueError, "dtype must be a floating torch.dtype"),
+    ({"input_size": 3, "hidden_size": 8, "device": "gpu0"}, ValueError, "device must name a torch device"),
+    ({"input_size": 3, "hidden_size": 8, "out_key": None}, ValueError, "out_key must be a tensordict key"),
+    ({"input_size": 3, "hidden_size": 8, "in_key": 3}, ValueError, "in_key must be a tensordict key"),
+    ({"input_size": 3, "hidden_size": 8, "context_key": ["c"]}, ValueError, "context_key must be a tensordict key"),
+    ({"input_size": 3, "hidden_size": 8, "feedback": 2}, ValueError, "feedback must be a sequence"),
+    ({"input_size": 3, "hidden_size": 8, "feedback": [0.5]}, ValueError, r"feedback must be a sequence .*ints"),
+    ({"input_size": 3, "hidden_size": 8, "output_size": 2, "feedback": [3]}, ValueError, r"feedback must list .*\[0, 2\)"),
+    ({"input_size": 3, "hidden_size": 8, "out_keys": ["o", ("next", "h")], "context_key": "c"}, ValueError,
+     "either out_keys"),
+    ({"cell": CTRNNCell(1, 4, 0, 4), "dtype": torch.float64}, ValueError, "cannot be passed along with dtype"),
+    ({"cell": CTRNNCell(1, 4, 0, 4), "feedback": (0,)}, ValueError, "cannot be passed along with feedback"),
+])
+def test_bad_constructor_input_is_an_error_naming_the_argument(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        CTRNNModule(**kwargs)
+

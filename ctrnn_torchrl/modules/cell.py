@@ -21,6 +21,18 @@ def _affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 _AFFINE = {0: torch.addmm, 1: torch.baddbmm}
 
 
+def _factory_kwargs(device, dtype) -> dict:
+    """``{"device", "dtype"}`` for the parameters' factories, checked (``ValueError`` naming the argument)."""
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise ValueError(f"dtype must be a floating torch.dtype (e.g. torch.float64), got {dtype!r}.")
+    if device is not None:
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(f"device must name a torch device (e.g. 'cpu'), got {device!r}: {err}") from None
+    return {"device": device, "dtype": dtype}
+
+
 class CTRNNCell(nn.Module):
     """A Jordan-type CTRNN with leaky-integrator output and context units.
 
@@ -57,6 +69,9 @@ class CTRNNCell(nn.Module):
             the outputs to span their range).
         dt: integration step of Eq. 10 (paper: 1).
         feedback: indices of the output units fed back as inputs (default none).
+        device: where the parameters and buffers are made (default: torch's default device).
+        dtype: their floating dtype (default: torch's default dtype). The paper's
+            pendulum runs in float32; ``torch.float64`` for gradient checks.
 
     The parameters follow the ``x @ W`` layout (``W`` of shape ``[in, out]``) so
     that a stack of learners' parameters (``[N, in, out]``, e.g. from
@@ -84,8 +99,11 @@ class CTRNNCell(nn.Module):
         psi: float = 10.0,
         dt: float = 1.0,
         feedback: Sequence[int] = (),
+        device: torch.device | str | int | None = None,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        factory = _factory_kwargs(device, dtype)
         for name, size, low in (
             ("input_size", input_size, 1),
             ("hidden_size", hidden_size, 1),
@@ -110,7 +128,7 @@ class CTRNNCell(nn.Module):
         self.feedback = feedback
         self.dt = float(dt)
         state_size = output_size + context_size
-        tau = torch.as_tensor(tau, dtype=torch.get_default_dtype()).flatten()
+        tau = torch.as_tensor(tau, dtype=factory["dtype"] or torch.get_default_dtype()).flatten()
         if tau.numel() == 1:
             tau = tau.expand(state_size).clone()
         if tau.numel() != state_size:
@@ -126,10 +144,10 @@ class CTRNNCell(nn.Module):
             # tau below dt would make the leaky units oscillate and diverge.
             if not bool(torch.all(tau > dt)):
                 raise ValueError(f"a learnt tau must start above dt={dt}, got {tau.tolist()}.")
-            self.log_tau_excess = nn.Parameter((tau - dt).log())
+            self.log_tau_excess = nn.Parameter((tau - dt).log().to(factory["device"] or tau.device))
         else:
-            self.register_buffer("log_tau", tau.log())
-        self.register_buffer("psi", torch.full((state_size,), float(psi)))
+            self.register_buffer("log_tau", tau.log().to(factory["device"] or tau.device))
+        self.register_buffer("psi", torch.full((state_size,), float(psi), **factory))
         # Recurrent inputs: the fed-back outputs, then every context unit.
         rec_idx = list(feedback) + list(range(output_size, state_size))
         self._rec_idx = torch.tensor(rec_idx, dtype=torch.int64)
@@ -139,11 +157,11 @@ class CTRNNCell(nn.Module):
         n_in = input_size + len(rec_idx)
         bound_h = 1.0 / math.sqrt(n_in)
         bound_o = 1.0 / math.sqrt(hidden_size)
-        self.w_in = nn.Parameter(torch.empty(input_size, hidden_size).uniform_(-bound_h, bound_h))
-        self.w_rec = nn.Parameter(torch.empty(len(rec_idx), hidden_size).uniform_(-bound_h, bound_h))
-        self.b_hidden = nn.Parameter(torch.empty(hidden_size).uniform_(-bound_h, bound_h))
-        self.w_out = nn.Parameter(torch.empty(hidden_size, state_size).uniform_(-bound_o, bound_o))
-        self.b_out = nn.Parameter(torch.empty(state_size).uniform_(-bound_o, bound_o))
+        self.w_in = nn.Parameter(torch.empty(input_size, hidden_size, **factory).uniform_(-bound_h, bound_h))
+        self.w_rec = nn.Parameter(torch.empty(len(rec_idx), hidden_size, **factory).uniform_(-bound_h, bound_h))
+        self.b_hidden = nn.Parameter(torch.empty(hidden_size, **factory).uniform_(-bound_h, bound_h))
+        self.w_out = nn.Parameter(torch.empty(hidden_size, state_size, **factory).uniform_(-bound_o, bound_o))
+        self.b_out = nn.Parameter(torch.empty(state_size, **factory).uniform_(-bound_o, bound_o))
 
     @property
     def state_size(self) -> int:

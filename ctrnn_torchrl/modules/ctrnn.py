@@ -15,7 +15,10 @@ from .cell import CTRNNCell
 __all__ = ["CTRNNModule"]
 
 # The cell arguments at their defaults: with ``cell=...`` any other value is an error.
-_CELL_DEFAULTS = {"tau": 5.0, "learn_tau": False, "psi": 10.0, "feedback": ()}
+_CELL_DEFAULTS = {"tau": 5.0, "learn_tau": False, "psi": 10.0}
+
+# ``context_key``'s default: "ctrnn_context", or none when ``context_size`` is left out.
+_DEFAULT_CONTEXT_KEY = object()
 
 
 class CTRNNModule(TensorDictModuleBase):
@@ -47,23 +50,64 @@ class CTRNNModule(TensorDictModuleBase):
     applied with ``params.to_module(module)``) run as an ensemble when the
     tensordict has the learner dim first: see :meth:`CTRNNCell.scan`.
 
+    Two ways to call it:
+
+    * **the paper's form**, all four sizes: ``CTRNNModule(1, 10, 3, 3,
+      feedback=(1, 2))`` is the paper's net, 3 readout units
+      ``[theta_hat, V, U]`` and 3 context units; only the outputs named in
+      ``feedback`` are fed back.
+    * **the GRU-style form**, as a :class:`~torchrl.modules.GRUModule` is made:
+      ``CTRNNModule(input_size=3, hidden_size=16, in_key="observation",
+      out_key="embed")``. With ``context_size`` and/or ``output_size`` left
+      out, the network is a memory: ``output_size = hidden_size`` leaky output
+      units, no context units (``context_size=0``) and no ``"ctrnn_context"``
+      key, and every output unit fed back through the hidden layer
+      (``feedback=range(output_size)``), so ``out_key`` holds ``hidden_size``
+      features carried from step to step, as a GRU's output.
+
+    Differences from :class:`~torchrl.modules.GRUModule` that remain:
+
+    * ``hidden_size`` is the width of the hidden layer of Eq. 6, not the size of
+      the state: the state ``u`` is the ``output_size + context_size`` leaky
+      units (the same number as a GRU's in the GRU-style form, where
+      ``output_size = hidden_size`` and there is no context).
+    * The positional arguments after ``hidden_size`` are ``context_size`` and
+      ``output_size``, not ``num_layers`` and ``bias``; there is one layer and
+      no ``num_layers``, ``bias``, ``dropout``, ``bidirectional`` or
+      ``python_based``.
+    * The state key defaults to ``"recurrent_state_ctrnn"`` (GRU:
+      ``"recurrent_state"``), so a CTRNN and a GRU can share an environment;
+      ``in_key`` and ``out_key`` have defaults (``"observation"``,
+      ``"ctrnn_output"``) where a GRU requires them.
+    * The primer's spec has shape ``(output_size + context_size,)``, a GRU's
+      ``(num_layers, hidden_size)``; it has the parameters' dtype and device.
+    * The outputs are sigmoid activations in ``(0, 1)``, ``0.5`` after a reset
+      (a GRU's are in ``(-1, 1)``, ``0`` after a reset), and
+      ``("next", recurrent_state)`` is written at every step (see above).
+    * ``dtype=`` is accepted beside ``device=``, and inputs must have the
+      parameters' dtype (a ``TypeError`` naming the key otherwise).
+
     Args:
         input_size: number of external inputs (the paper: 1, the angle).
         hidden_size: hidden units (paper: 10).
         context_size: context units (paper: 3; 0 for a no-context ablation).
-        output_size: output units (paper: 3, ``[theta_hat, V, U]``).
+            Defaults to 0.
+        output_size: output units (paper: 3, ``[theta_hat, V, U]``). Defaults
+            to ``hidden_size``.
 
     Keyword Args:
         tau: time constant(s) of the output and context units (default 5).
         learn_tau: learn ``tau`` (kept positive through ``log tau``).
         psi: output gain of Eq. 9 (default 10).
         feedback: output units fed back as inputs (paper: ``(1, 2)``, V and U).
+            Defaults to none in the paper's form (all four sizes given), to
+            every output unit in the GRU-style form.
         in_key: the input key. Defaults to ``"observation"``.
         out_key: the key of the output activations ``O(t+1)``, shape
             ``batch + (output_size,)``. Defaults to ``"ctrnn_output"``.
         context_key: the key of the context activations ``C(t+1)``, shape
             ``batch + (context_size,)``; ``None`` to not write them. Defaults to
-            ``"ctrnn_context"``.
+            ``"ctrnn_context"``, or ``None`` when ``context_size`` is left out.
         recurrent_state: the key of the state ``u``, shape
             ``batch + (output_size + context_size,)``, read at the root and
             written under ``"next"``. Defaults to ``"recurrent_state_ctrnn"``.
@@ -82,6 +126,10 @@ class CTRNNModule(TensorDictModuleBase):
             kernels where they are built). The same values, many times faster to
             differentiate over long sequences, but first-order only and not
             under :func:`torch.vmap`. Defaults to ``False``.
+        device: where the parameters are made (and the primer's spec lies).
+            Defaults to torch's default device.
+        dtype: the parameters' (and the primer's and inputs') floating dtype.
+            Defaults to torch's default dtype.
 
     Attributes:
         cell: the wrapped :class:`CTRNNCell`.
@@ -122,6 +170,12 @@ class CTRNNModule(TensorDictModuleBase):
         >>> replay["ctrnn_output"].sum().backward()
         >>> ctrnn.cell.w_rec.grad.shape
         torch.Size([5, 10])
+        >>> # the GRU-style form: 16 leaky units carried from step to step, all fed back
+        >>> memory = CTRNNModule(input_size=1, hidden_size=16, in_key="observation", out_key="embed")
+        >>> memory.in_keys, memory.out_keys, memory.cell.feedback == tuple(range(16))
+        (['observation', 'recurrent_state_ctrnn', 'is_init'], ['embed', ('next', 'recurrent_state_ctrnn')], True)
+        >>> memory(td.select("observation", "is_init"))["embed"].shape
+        torch.Size([4, 16])
     """
 
     def __init__(
@@ -134,34 +188,53 @@ class CTRNNModule(TensorDictModuleBase):
         tau: float | Sequence[float] | torch.Tensor = 5.0,
         learn_tau: bool = False,
         psi: float = 10.0,
-        feedback: Sequence[int] = (),
+        feedback: Sequence[int] | None = None,
         in_key: NestedKey = "observation",
         out_key: NestedKey = "ctrnn_output",
-        context_key: NestedKey | None = "ctrnn_context",
+        context_key: NestedKey | None = _DEFAULT_CONTEXT_KEY,
         recurrent_state: NestedKey = "recurrent_state_ctrnn",
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
         default_recurrent_mode: bool | None = None,
         cell: CTRNNCell | None = None,
         fused: bool = False,
+        device: torch.device | str | int | None = None,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        context_key_given = context_key is not _DEFAULT_CONTEXT_KEY
         if cell is None:
+            if not context_key_given:
+                context_key = None if context_size is None else "ctrnn_context"
+            paper_form = context_size is not None and output_size is not None  # all four sizes given
+            if context_size is None:
+                context_size = 0
+            if output_size is None:
+                output_size = hidden_size
+            if feedback is None:  # the GRU-style memory feeds every output back; the paper's readouts none
+                feedback = () if paper_form or not isinstance(output_size, int) else range(output_size)
             cell = CTRNNCell(
                 input_size, hidden_size, context_size, output_size,
-                tau=tau, learn_tau=learn_tau, psi=psi, feedback=feedback,
+                tau=tau, learn_tau=learn_tau, psi=psi, feedback=_check_feedback(feedback), device=device, dtype=dtype,
             )
         else:
             if not isinstance(cell, CTRNNCell):
                 raise TypeError(f"cell must be a CTRNNCell, got {type(cell).__name__}.")
-            given = [name for name, size in (("input_size", input_size), ("hidden_size", hidden_size),
-                                             ("context_size", context_size), ("output_size", output_size))
-                     if size is not None]
-            cell_kwargs = {"tau": tau, "learn_tau": learn_tau, "psi": psi, "feedback": tuple(feedback)}
+            if not context_key_given:
+                context_key = "ctrnn_context"
+            given = [name for name, value in (("input_size", input_size), ("hidden_size", hidden_size),
+                                              ("context_size", context_size), ("output_size", output_size),
+                                              ("feedback", feedback), ("device", device), ("dtype", dtype))
+                     if value is not None]
+            cell_kwargs = {"tau": tau, "learn_tau": learn_tau, "psi": psi}
             given += [name for name, value in cell_kwargs.items()
-                      if not (isinstance(value, (bool, int, float, tuple)) and value == _CELL_DEFAULTS[name])]
+                      if not (isinstance(value, (bool, int, float)) and value == _CELL_DEFAULTS[name])]
             if given:
                 raise ValueError(f"A CTRNNCell instance cannot be passed along with {', '.join(given)}.")
+        for name, key in (("in_key", in_key), ("out_key", out_key), ("recurrent_state", recurrent_state)):
+            _check_key(name, key)
+        if context_key is not None:
+            _check_key("context_key", context_key)
         if in_keys is None:
             in_keys = [in_key, recurrent_state]
         elif in_key != "observation" or recurrent_state != "recurrent_state_ctrnn":
@@ -170,7 +243,7 @@ class CTRNNModule(TensorDictModuleBase):
             out_keys = [out_key, ("next", recurrent_state)]
             if context_key is not None:
                 out_keys.insert(1, context_key)
-        elif out_key != "ctrnn_output" or context_key != "ctrnn_context" or recurrent_state != "recurrent_state_ctrnn":
+        elif out_key != "ctrnn_output" or context_key_given or recurrent_state != "recurrent_state_ctrnn":
             raise ValueError("Pass either out_keys or out_key/context_key/recurrent_state, not both.")
         in_keys = unravel_key_list(list(in_keys))
         out_keys = unravel_key_list(list(out_keys))
@@ -222,7 +295,7 @@ class CTRNNModule(TensorDictModuleBase):
                 f"in_keys={self.in_keys} and out_keys={self.out_keys} instead."
             )
         return TensorDictPrimer(
-            {state_key: Unbounded(shape=(self.cell.state_size,), dtype=self.cell.w_in.dtype)},
+            {state_key: Unbounded(shape=(self.cell.state_size,), dtype=self.cell.w_in.dtype, device=self.cell.w_in.device)},
             expand_specs=True,
         )
 
@@ -282,6 +355,23 @@ class CTRNNModule(TensorDictModuleBase):
             tensordict.set(self.out_keys[1], act[..., cell.output_size :])
         tensordict.set(self.out_keys[-1], states)
         return tensordict
+
+
+def _check_key(name: str, key) -> None:
+    """A tensordict key: a str or a non-empty tuple of str (``ValueError`` naming the argument)."""
+    if not (isinstance(key, str) or (isinstance(key, tuple) and key and all(isinstance(k, str) for k in key))):
+        raise ValueError(f"{name} must be a tensordict key (a str or a tuple of str), got {key!r}.")
+
+
+def _check_feedback(feedback) -> tuple[int, ...]:
+    """``feedback`` as a tuple of ints (``ValueError`` naming it otherwise; its range is the cell's check)."""
+    try:
+        values = tuple(feedback)
+    except TypeError:
+        raise ValueError(f"feedback must be a sequence of output indices, got {feedback!r}.") from None
+    if not all(isinstance(i, int) and not isinstance(i, bool) for i in values):
+        raise ValueError(f"feedback must be a sequence of output indices (ints), got {feedback!r}.")
+    return values
 
 
 def _get(
