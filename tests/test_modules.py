@@ -648,3 +648,25 @@ def test_bad_constructor_input_is_an_error_naming_the_argument(kwargs, error, ma
     with pytest.raises(error, match=match):
         CTRNNModule(**kwargs)
 
+
+def test_the_nan_guard_breaks_no_graph_under_torch_compile():
+    module = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+
+    def step(obs, is_init):
+        return module(TensorDict({"observation": obs, "is_init": is_init}, obs.shape[:1]))["ctrnn_output"]
+
+    is_init = torch.ones(4, 1, dtype=torch.bool)
+    explained = torch._dynamo.explain(step)(torch.rand(4, 1), is_init)
+    from_guard = [b for b in explained.break_reasons
+                  if any(f.name == "_check_finite" or "isfinite" in (f.line or "") for f in b.user_stack)]
+    assert not from_guard, [b.reason for b in from_guard]
+    assert explained.graph_break_count == 0, [b.reason for b in explained.break_reasons]
+    # compiled, the guard still refuses a NaN: an in-graph assertion naming the key
+    torch._dynamo.reset()
+    compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
+    assert compiled(torch.rand(4, 1), is_init).shape == (4, 3)
+    obs = torch.rand(4, 1)
+    obs[1] = float("nan")
+    with pytest.raises(RuntimeError, match="non-finite 'observation'"):
+        compiled(obs, is_init)
+    torch._dynamo.reset()

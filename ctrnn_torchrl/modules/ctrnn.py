@@ -86,6 +86,9 @@ class CTRNNModule(TensorDictModuleBase):
       ``("next", recurrent_state)`` is written at every step (see above).
     * ``dtype=`` is accepted beside ``device=``, and inputs must have the
       parameters' dtype (a ``TypeError`` naming the key otherwise).
+    * A non-finite input is refused (``ValueError`` naming the key and batch
+      index; under :func:`torch.compile` an in-graph assertion, a
+      ``RuntimeError`` naming the key, with no graph break).
 
     Args:
         input_size: number of external inputs (the paper: 1, the angle).
@@ -334,12 +337,7 @@ class CTRNNModule(TensorDictModuleBase):
         batch = tensordict.shape
         dtype = cell.w_in.dtype
         x = _get(tensordict, in_key, batch + (cell.input_size,), dtype)
-        if not torch._C._functorch.is_functorch_wrapped_tensor(x) and not bool(torch.isfinite(x).all()):
-            bad = torch.nonzero(~torch.isfinite(x).all(-1))[0].tolist()
-            raise ValueError(
-                f"CTRNNModule got a non-finite {in_key!r} at batch index {tuple(bad)}: a NaN or inf input would "
-                f"spread through the recurrent state for the rest of the sequence."
-            )
+        _check_finite(x, in_key)
         is_init = _get(tensordict, init_key, batch + (1,), torch.bool)
         u = _get(tensordict, state_key, batch + (cell.state_size,), dtype, required=False)
         if seq:
@@ -372,6 +370,26 @@ def _check_feedback(feedback) -> tuple[int, ...]:
     if not all(isinstance(i, int) and not isinstance(i, bool) for i in values):
         raise ValueError(f"feedback must be a sequence of output indices (ints), got {feedback!r}.")
     return values
+
+
+def _check_finite(x: torch.Tensor, key: NestedKey) -> None:
+    """The NaN guard: a non-finite input would spread through the recurrent state for the rest of the sequence.
+
+    Eagerly a ``ValueError`` naming the key and the first bad batch index. Under
+    :func:`torch.compile` an in-graph assertion (``torch._assert_async``, a
+    ``RuntimeError`` naming the key) instead of a data-dependent branch, so the
+    guard breaks no graph. Skipped under :func:`torch.vmap`, where the check
+    would have to read the batched values.
+    """
+    message = (f"CTRNNModule got a non-finite {key!r}: a NaN or inf input would spread through the recurrent "
+               f"state for the rest of the sequence.")
+    if torch.compiler.is_compiling():
+        torch._assert_async(torch.isfinite(x).all(), message)
+        return
+    if torch._C._functorch.is_functorch_wrapped_tensor(x) or bool(torch.isfinite(x).all()):
+        return
+    bad = torch.nonzero(~torch.isfinite(x).all(-1))[0].tolist()
+    raise ValueError(message.replace(f"{key!r}:", f"{key!r} at batch index {tuple(bad)}:"))
 
 
 def _get(
