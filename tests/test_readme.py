@@ -1,6 +1,7 @@
 """Every ```python block of the README runs as written (from the repository's root, as a user would)."""
 import os
 import re
+import warnings
 from pathlib import Path
 
 import pytest
@@ -27,7 +28,13 @@ def test_the_readme_has_no_unfilled_placeholder():
 def test_a_readme_python_block_runs(index, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)  # the README's paths are relative to the checkout
     namespace = {"__name__": f"readme_block_{index}"}
-    exec(compile(python_blocks()[index], f"{README}:block{index}", "exec"), namespace)
+    filename = f"{README}:block{index}"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        exec(compile(python_blocks()[index], filename, "exec"), namespace)
+    # The example warns of nothing of its own (warnings from inside the libraries it calls are theirs).
+    own = [f"line {w.lineno}: {w.category.__name__}: {w.message}" for w in caught if w.filename == filename]
+    assert not own, own
     printed = capsys.readouterr().out
     assert printed.strip(), "each README example prints what it shows"
     # A printed number that the README shows in a trailing comment is what the block prints.
