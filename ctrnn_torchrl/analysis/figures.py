@@ -63,15 +63,22 @@ def learning_curve(
 
 def phase_portraits(trials: Sequence[tuple[str, TensorDictBase]], path: str | os.PathLike) -> None:
     """Fig. 6: theta-theta_dot trajectories coloured by the predicted value, one panel a trial."""
-    fig, axes = plt.subplots(1, len(trials), figsize=(4 * len(trials), 4), squeeze=False)
+    fig = _phase_portraits_figure(trials)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _phase_portraits_figure(trials: Sequence[tuple[str, TensorDictBase]]):
+    # The constrained layout spaces the panels by their labels: each panel's y-label clear of
+    # its own tick labels and of the panel to its left, the colour bar beside the last.
+    fig, axes = plt.subplots(1, len(trials), figsize=(4 * len(trials), 4), squeeze=False, layout="constrained")
     for ax, (label, trial) in zip(axes[0], trials):
         s = _series(trial)
         sc = ax.scatter(s["theta"], s["theta_dot"], c=s["value"], cmap="jet", vmin=0, vmax=1, s=8)
         ax.set(xlabel="θ [deg]", ylabel="θ̇ [deg/s]", title=label, xlim=(-360, 360))
-    fig.colorbar(sc, ax=axes[0].tolist(), label="predicted V")
+    fig.colorbar(sc, ax=axes[0].tolist(), label="predicted V", pad=0.01)
     fig.suptitle("Fig. 6. Trajectory of pendulum and predicted value function")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
 
 
 def time_course(trial: TensorDictBase, path: str | os.PathLike, *, label: str = "") -> None:
