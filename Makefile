@@ -1,22 +1,31 @@
 # The two set-up-free commands of the README: `make reproduce` and `make test`.
-# Both create (or reuse) the project's own virtual environment in .venv.
+# Both create (or reuse) the project's own virtual environment in .venv, with the
+# newest torchrl and tensordict that pyproject.toml admits (what a fresh
+# `pip install -e .` picks). `make test-oldest` runs the suite's fast part
+# against the oldest supported pair, in .venv-oldest.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+OLDEST := .venv-oldest
+OLDEST_PY := $(OLDEST)/bin/python
+OLDEST_STAMP := $(OLDEST)/.installed
+# the oldest torchrl / tensordict pyproject.toml admits (>=0.14)
+OLDEST_PINS := torchrl==0.14.1 tensordict==0.14.3
 
-.PHONY: reproduce test venv clean
+.PHONY: reproduce test test-oldest venv clean
 
 venv: $(STAMP)
 
 # torch is pinned to the CPU build that lies on this machine's disk (an unpinned
 # torch pulls a multi-GB CUDA build); it is installed before the package so that
-# the package's `torch>=` range is already satisfied.
-$(STAMP): pyproject.toml
+# the package's `torch>=` range is already satisfied. `-U torchrl tensordict`:
+# the newest pair within the pins, also in a .venv made before they were widened.
+$(STAMP): pyproject.toml ctrnn_torchrl/_version.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -e ".[test]" -U torchrl tensordict
 	touch $(STAMP)
 
 reproduce: $(STAMP)
@@ -30,5 +39,17 @@ $(VENV)/.installed-ray: $(STAMP)
 test: $(VENV)/.installed-ray
 	$(PY) -m pytest
 
+$(OLDEST_STAMP): pyproject.toml ctrnn_torchrl/_version.py
+	test -x $(OLDEST_PY) || $(PYTHON) -m venv $(OLDEST)
+	$(OLDEST_PY) -m pip install -q --upgrade pip
+	$(OLDEST_PY) -m pip install -q torch==2.13.0
+	$(OLDEST_PY) -m pip install -q -e ".[test]" $(OLDEST_PINS)
+	touch $(OLDEST_STAMP)
+
+# the suite without its slow tests (tests/conftest.py names them), on the oldest pair
+test-oldest: $(OLDEST_STAMP)
+	$(OLDEST_PY) -c "import torch, torchrl, tensordict; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'tensordict', tensordict.__version__)"
+	$(OLDEST_PY) -m pytest -m "not slow"
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(OLDEST) runs
