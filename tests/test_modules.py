@@ -589,6 +589,14 @@ def test_the_gru_style_call_makes_a_memory_keyed_as_a_gru_module():
     assert module.in_keys == [k.replace("recurrent_state", STATE) for k in gru.in_keys]
     assert module.out_keys == ["embed", ("next", STATE)] and gru.out_keys == ["embed", ("next", "recurrent_state")]
     assert module.make_tensordict_primer().primers[STATE].shape == (16,)
+    # the very net of the explicit memory form (the PPO recipe's), draw for draw
+    torch.manual_seed(1)
+    explicit = CTRNNModule(3, 16, 0, 16, feedback=range(16), context_key=None, out_key="embed")
+    torch.manual_seed(1)
+    gru_style = CTRNNModule(input_size=3, hidden_size=16, in_key="observation", out_key="embed")
+    assert gru_style.out_keys == explicit.out_keys and gru_style.cell.feedback == explicit.cell.feedback
+    for (name, a), b in zip(explicit.state_dict().items(), gru_style.state_dict().values()):
+        assert torch.equal(a, b), name
     # one step, then the whole sequence in recurrent mode: the same outputs
     td = TensorDict({"observation": torch.rand(2, 5, 3), "is_init": torch.zeros(2, 5, 1, dtype=torch.bool)}, [2, 5])
     td["is_init"][:, 0] = True
@@ -638,6 +646,7 @@ def test_device_and_dtype_are_honoured_by_the_parameters_and_the_primer():
     ({"input_size": 3, "hidden_size": 8, "context_key": ["c"]}, ValueError, "context_key must be a tensordict key"),
     ({"input_size": 3, "hidden_size": 8, "feedback": 2}, ValueError, "feedback must be a sequence"),
     ({"input_size": 3, "hidden_size": 8, "feedback": [0.5]}, ValueError, r"feedback must be a sequence .*ints"),
+    ({"input_size": 3, "hidden_size": 8, "feedback": [True]}, ValueError, r"feedback must be a sequence .*ints"),
     ({"input_size": 3, "hidden_size": 8, "output_size": 2, "feedback": [3]}, ValueError, r"feedback must list .*\[0, 2\)"),
     ({"input_size": 3, "hidden_size": 8, "out_keys": ["o", ("next", "h")], "context_key": "c"}, ValueError,
      "either out_keys"),

@@ -1,6 +1,7 @@
 """The CTRNN of Arie et al. (2007), Sec. 2.2, as a TorchRL recurrent TensorDict module."""
 from __future__ import annotations
 
+import operator
 from typing import Sequence
 
 import torch
@@ -17,8 +18,15 @@ __all__ = ["CTRNNModule"]
 # The cell arguments at their defaults: with ``cell=...`` any other value is an error.
 _CELL_DEFAULTS = {"tau": 5.0, "learn_tau": False, "psi": 10.0}
 
-# ``context_key``'s default: "ctrnn_context", or none when ``context_size`` is left out.
-_DEFAULT_CONTEXT_KEY = object()
+
+class _DefaultContextKey:
+    """``context_key``'s default: ``"ctrnn_context"``, or ``None`` when ``context_size`` is left out."""
+
+    def __repr__(self) -> str:
+        return "'ctrnn_context' (None without context_size)"
+
+
+_DEFAULT_CONTEXT_KEY = _DefaultContextKey()
 
 
 class CTRNNModule(TensorDictModuleBase):
@@ -59,11 +67,12 @@ class CTRNNModule(TensorDictModuleBase):
     * **the GRU-style form**, as a :class:`~torchrl.modules.GRUModule` is made:
       ``CTRNNModule(input_size=3, hidden_size=16, in_key="observation",
       out_key="embed")``. With ``context_size`` and/or ``output_size`` left
-      out, the network is a memory: ``output_size = hidden_size`` leaky output
-      units, no context units (``context_size=0``) and no ``"ctrnn_context"``
-      key, and every output unit fed back through the hidden layer
-      (``feedback=range(output_size)``), so ``out_key`` holds ``hidden_size``
-      features carried from step to step, as a GRU's output.
+      out, the network is a memory: ``output_size`` defaults to
+      ``hidden_size`` leaky output units, ``context_size`` to 0 (and then no
+      ``"ctrnn_context"`` key is written), and every output unit is fed back
+      through the hidden layer (``feedback=range(output_size)``), so
+      ``out_key`` holds ``hidden_size`` features carried from step to step, as
+      a GRU's output.
 
     Differences from :class:`~torchrl.modules.GRUModule` that remain:
 
@@ -367,9 +376,12 @@ def _check_feedback(feedback) -> tuple[int, ...]:
         values = tuple(feedback)
     except TypeError:
         raise ValueError(f"feedback must be a sequence of output indices, got {feedback!r}.") from None
-    if not all(isinstance(i, int) and not isinstance(i, bool) for i in values):
-        raise ValueError(f"feedback must be a sequence of output indices (ints), got {feedback!r}.")
-    return values
+    try:
+        if any(isinstance(i, bool) for i in values):
+            raise TypeError
+        return tuple(operator.index(i) for i in values)
+    except TypeError:
+        raise ValueError(f"feedback must be a sequence of output indices (ints), got {feedback!r}.") from None
 
 
 def _check_finite(x: torch.Tensor, key: NestedKey) -> None:
