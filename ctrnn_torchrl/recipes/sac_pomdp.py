@@ -202,6 +202,18 @@ def primers(module) -> list:
 # ----------------------------------------------------------------------------- training
 
 
+def make_buffer(args) -> TensorDictReplayBuffer:
+    """The replay of the collected steps in order; a sample is ``--slices`` slices of ``--slice-len`` steps within a trial.
+
+    The :class:`~torchrl.data.SliceSampler` finds the trials by their ends
+    (``("next", "done")``), draws only slices that fit in one (``strict_length``)
+    and marks each slice's first step ``"is_init"``.
+    """
+    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=True)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer), sampler=sampler,
+                                  batch_size=args.slices * args.slice_len)
+
+
 def update(loss_fn, optims, updater, batch) -> dict:
     """One SAC step on a batch of slices ``[S, L]`` (the loss masks the burn-in); then the targets' soft update."""
     out = loss_fn(batch)
@@ -247,9 +259,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     critic_params = list(loss_fn.qvalue_network_params.values(True, True)) + list(loss_fn.critic_core_params.values(True, True))
     optims = [torch.optim.Adam(actor_params, lr=args.lr), torch.optim.Adam(critic_params, lr=args.lr),
               torch.optim.Adam([loss_fn.log_alpha], lr=args.lr)]
-    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=True)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer), sampler=sampler,
-                                    batch_size=args.slices * args.slice_len)
+    buffer = make_buffer(args)
     batches = -(-args.frames // args.frames_per_batch)
     collector = Collector(env, actor, frames_per_batch=args.frames_per_batch,
                           total_frames=batches * args.frames_per_batch, init_random_frames=args.init_random_frames)

@@ -1,0 +1,143 @@
+"""Recurrent SAC: the recipe end to end per core, slices within trials, the burn-in, the loss's gradients and its evaluation."""
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+from ctrnn_torchrl.envs.pomdp import make_task_env
+from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss
+from ctrnn_torchrl.recipes import sac_pomdp as sac
+
+torch.set_num_threads(1)
+
+# 3 swing-up trials, the first of random actions, each followed by 12 updates on 4 slices of 12 steps (3 of burn-in).
+TINY = ["--env", "swingup", "--frames", "360", "--init-random-frames", "120", "--slices", "4", "--slice-len", "12",
+        "--burn-in", "3", "--utd", "0.1", "--eval-every", "240", "--eval-episodes", "2", "--hidden", "8",
+        "--head", "16", "--buffer", "1000"]
+
+
+@pytest.mark.parametrize("core", ["ctrnn", "gru", "lstm", "mlp"])
+def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
+    extra = ["--full-observation"] if core == "mlp" else []
+    assert sac.main(["--core", core, "--out", str(tmp_path)] + TINY + extra) == 0
+    m = json.loads((tmp_path / core / "seed0" / "metrics.json").read_text())
+    assert m["core"] == core and m["task"] == "swingup" and m["frames"] == 360 and m["updates"] == 36
+    assert [e["frames"] for e in m["evals"]] == [240, 360] and m["final_eval_return"] == m["evals"][-1]["return_mean"]
+    assert m["evals"][-1]["return_std"] == pytest.approx(0.0, abs=1e-4)  # from rest, noise-free: one trial
+    assert [c["frames"] for c in m["balance_checks"]] == [120, 240, 360]
+    assert m["first_balance_trial"] is None or m["first_balance_trial"] in (1, 2, 3)
+    assert isinstance(m["robust_balance"], bool) and m["steps_per_s"] > 0
+    assert m["core_parameters"] > 0 and m["full_observation"] == (core == "mlp")
+    assert list((tmp_path / core / "seed0" / "logs").rglob("loss_qvalue.csv"))
+    assert f"| {core} | 1 |" in (tmp_path / "summary.md").read_text()
+
+
+def _slices(core="gru", burn_in=3, S=4, L=10):
+    args = sac.parse_args(["--env", "swingup", "--core", core, "--hidden", "8", "--head", "16", "--slices", str(S),
+                           "--slice-len", str(L), "--burn-in", str(burn_in)])
+    torch.manual_seed(0)
+    env = make_task_env("swingup", 1, seed=0)
+    agent = sac.make_agent(core, args, env)
+    loss = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
+                            critic_core=agent["critic_core"], burn_in=burn_in, loss_function="l2")
+    loss.make_value_estimator(gamma=0.98)
+    obs = torch.rand(S, L + 1, 1)
+    batch = TensorDict({"observation": obs[:, :-1], "action": torch.rand(S, L, 1) * 4 - 2,
+                        "is_init": torch.zeros(S, L, 1, dtype=torch.bool),
+                        "next": {"observation": obs[:, 1:], "reward": torch.rand(S, L, 1),
+                                 "done": torch.zeros(S, L, 1, dtype=torch.bool),
+                                 "terminated": torch.zeros(S, L, 1, dtype=torch.bool),
+                                 "is_init": torch.zeros(S, L, 1, dtype=torch.bool)}}, [S, L])
+    return agent, loss, batch
+
+
+@pytest.mark.parametrize("core", ["ctrnn", "gru", "lstm"])
+def test_burn_in_steps_carry_no_gradient_into_the_losses(core):
+    torch.manual_seed(1)
+    _, loss, batch = _slices(core)
+    obs = batch["observation"].clone().requires_grad_(True)
+    batch["observation"] = obs
+    out = loss(batch)
+    total = out["loss_actor"] + out["loss_qvalue"]
+    (grad,) = torch.autograd.grad(total, obs)
+    assert grad[:, :3].abs().max() == 0 and grad[:, 3:].abs().max() > 0
+    # the burn-in's actions and rewards are not in the losses at all; its observations only warm the state
+    other = batch.clone()
+    other["action"][:, :3] = 0.0
+    other["next", "reward"][:, :3] = 5.0
+    torch.manual_seed(2)
+    a = loss(batch.detach())
+    torch.manual_seed(2)
+    b = loss(other.detach())
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    warmed = batch.detach().clone()
+    warmed["observation"][:, 0] += 0.5
+    torch.manual_seed(2)
+    assert not torch.equal(loss(warmed)["loss_qvalue"], a["loss_qvalue"])
+
+
+def test_the_actor_loss_does_not_train_the_critic_core_and_the_target_core_soft_updates():
+    from torchrl.objectives import SoftUpdate
+
+    _, loss, batch = _slices("gru", burn_in=0)
+    out = loss(batch)
+    critic = list(loss.critic_core_params.values(True, True))
+    grads = torch.autograd.grad(out["loss_actor"], critic, allow_unused=True)
+    assert all(g is None or g.abs().max() == 0 for g in grads)
+    grads = torch.autograd.grad(out["loss_qvalue"], critic, allow_unused=True)
+    assert any(g is not None and g.abs().max() > 0 for g in grads)
+    updater = SoftUpdate(loss, tau=0.5)
+    target = [t.clone() for t in loss.target_critic_core_params.values(True, True)]
+    with torch.no_grad():
+        for p in critic:
+            p.add_(1.0)
+    updater.step()
+    for old, new, p in zip(target, loss.target_critic_core_params.values(True, True), critic):
+        torch.testing.assert_close(new, 0.5 * old + 0.5 * p)
+
+
+def test_sampled_slices_never_cross_a_trial_boundary():
+    args = sac.parse_args(TINY + ["--core", "gru", "--slices", "32", "--slice-len", "40", "--buffer", "2000"])
+    buffer = sac.make_buffer(args)
+    env = make_task_env("swingup", 1, seed=0)
+    from torchrl.collectors import Collector
+
+    collector = Collector(env, None, frames_per_batch=100, total_frames=1000)  # random actions; trials of 120 steps
+    for batch in collector:
+        buffer.extend(batch.reshape(-1))
+    collector.shutdown()
+    sample = buffer.sample().reshape(32, 40)
+    traj = sample["collector", "traj_ids"]
+    assert (traj == traj[:, :1]).all()  # one trajectory per slice
+    steps = sample["step_count"].squeeze(-1)
+    assert ((steps[:, 1:] - steps[:, :-1]) == 1).all()  # consecutive steps of it
+    assert not sample["next", "done"][:, :-1].any()  # a trial's end can only close a slice
+
+
+@pytest.mark.parametrize("core", ["ctrnn", "lstm"])
+def test_evaluation_is_deterministic_with_the_state_reset(core):
+    args = sac.parse_args(["--env-id", "Pendulum-v1", "--core", core, "--hidden", "8", "--head", "16"])
+    env = make_task_env(args.task, 1, hide=args.hide, seed=0)
+    policy = sac.make_agent(core, args, env)["policy"]
+
+    def evaluate(n):
+        return evaluate_policy(args.task, policy, hide=args.hide, primers=sac.primers(policy), episodes=n)
+
+    assert evaluate(3) == evaluate(3)
+    assert evaluate(2)["returns"] == evaluate(3)["returns"][:2]
+
+
+def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    for argv, needle in ((["--core", "rnn"], "--core"), (["--burn-in", "40", "--slice-len", "40"], "--burn-in"),
+                         (["--hide", "9"], "--hide"), (["--env", "swingup", "--hide", "0"], "--hide"),
+                         (["--full-observation", "--hide", "2"], "--full-observation"), (["--utd", "0"], "--utd"),
+                         (["--buffer", "10"], "--buffer")):
+        with pytest.raises(SystemExit) as exc:
+            sac.main(argv + ["--out", str(out)])
+        assert exc.value.code == 2, argv
+        assert needle in capsys.readouterr().err, argv
+        assert not out.exists()
