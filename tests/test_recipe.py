@@ -11,6 +11,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "pendulum_swingup.py"
+FAULTS = ROOT / "tests" / "faults.py"  # runs the recipe with a fault patched in from outside
 QUICK = ["--set", "epochs=2", "train_trials=3", "trials_per_update=2", "--no-gif", "--no-figures"]
 
 
@@ -24,8 +25,9 @@ def _load():
 recipe = _load()
 
 
-def run(out, *args, env=None, check=True):
-    cmd = [sys.executable, str(RECIPE), "--out", str(out), "--checkpoint-every", "0", *args]
+def run(out, *args, env=None, check=True, fault=None):
+    launch = [str(FAULTS), fault, str(RECIPE)] if fault else [str(RECIPE)]
+    cmd = [sys.executable, *launch, "--out", str(out), "--checkpoint-every", "0", *args]
     # this checkout's package, not whichever one the interpreter has installed (another worktree's)
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
@@ -69,12 +71,12 @@ def test_recipe_writes_each_learners_outputs_and_a_policy_that_loads(tmp_path):
     assert "Learned balance: " in summary and "| seed0 |" in summary
 
 
-def _kill_and_resume(tmp_path, crash):
+def _kill_and_resume(tmp_path, fault):
     args = ["--seeds", "0-2", "--max-trials", "10", *QUICK]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     run(whole, *args)
-    proc = run(killed, *args, env={"CTRNN_TORCHRL_CRASH": crash}, check=False)
-    assert proc.returncode == -9, proc.stderr[-2000:]  # SIGKILL at the crash point
+    proc = run(killed, *args, fault=fault, check=False)
+    assert proc.returncode == -9, proc.stderr[-2000:]  # SIGKILL at the fault
     assert not (killed / "summary.md").exists()
     resumed = run(killed, *args)
     assert "resuming" in resumed.stderr
@@ -89,11 +91,12 @@ def _kill_and_resume(tmp_path, crash):
 
 
 def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results_and_logs(tmp_path):
-    _kill_and_resume(tmp_path, "save:2")
+    _kill_and_resume(tmp_path, "kill-after-save:2")
 
 
 def test_a_run_killed_between_two_learners_log_rows_resumes_with_each_row_once(tmp_path):
-    _kill_and_resume(tmp_path, "logs:3")  # after the checkpoint of update 2, half of update 3's rows written
+    # after the checkpoint of update 2 (trial 4), seed0's rows of update 3 (trial 6) written, seed1's and seed2's not
+    _kill_and_resume(tmp_path, "kill-at-log:seed1:6")
 
 
 def test_a_fresh_run_over_old_logs_starts_them_anew(tmp_path):
@@ -132,6 +135,7 @@ def test_resume_names_each_differing_field_with_both_values(tmp_path):
     first = SwingUpRun(tmp_path, [0], config, progress=False, write_figures=False)
     first.open()
     first.run(2)
+    first.close()  # its folder's lock released (finish() would too)
     with pytest.raises(RunMismatch, match=r"phi: checkpoint 50\.0, command 20\.0; sigma_end: checkpoint 0\.05, "
                                           r"command 0\.1"):
         SwingUpRun(tmp_path, [0], config.replace(phi=20.0, sigma_end=0.1), progress=False).check_resumable()

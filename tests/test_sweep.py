@@ -98,10 +98,10 @@ def test_a_sweep_has_a_row_per_setting_and_each_learner_as_the_recipe_alone(whol
 
 def test_a_sweep_killed_mid_way_resumes_to_the_same_learners_each_trial_once(ray_address, alone, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, str(SWEEP), *TINY, "--no-figures", "--out", str(out), "--address", ray_address]
-    env = {**os.environ, "CTRNN_TORCHRL_CRASH": "results:3"}  # the driver SIGKILLed at Tune's third result
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    # the driver SIGKILLed at Tune's third result (patched in from outside by tests/faults.py)
+    cmd = [sys.executable, str(ROOT / "tests" / "faults.py"), "kill-at-result:3", str(SWEEP), *TINY, "--no-figures",
+           "--out", str(out), "--address", ray_address]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         _, err = proc.communicate(timeout=300)
     finally:

@@ -8,11 +8,14 @@ the outputs of ``docs/readings.md`` ("What a run writes"): per learner
 ``metrics.json``, the paper's figures, ``policy.pt`` (the best noise-free
 network) and ``final_policy.pt``, and one ``summary.md``.
 
-Resuming is strict: a checkpoint written with other seeds, names or settings
-is refused, naming each difference, before anything in the folder changes; only
-the trial budget and the stopping rule may differ. The logs are part of the
-checkpoint: on resume the CSV files are rewritten from it, so every update is
-in them once, whatever moment the previous process was killed at.
+Resuming is strict: a checkpoint written with other seeds, names, settings
+or another logger is refused, naming each difference, before anything in the
+folder changes; only the trial budget and the stopping rule may differ. The
+logs are part of the checkpoint: on resume the CSV files are rewritten from it,
+so every update is in them once, whatever moment the previous process was
+killed at. The checkpoint holds no path: a folder moved or copied resumes into
+itself. One process at a time runs in a folder (``run.lock``, see
+:class:`~ctrnn_torchrl.learners.lock.FolderLock`).
 """
 from __future__ import annotations
 
@@ -30,16 +33,21 @@ from typing import Callable, Sequence
 import torch
 from torchrl.record.loggers import get_logger
 
+from .._io import WriteError, save_atomically
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS
 from ..analysis.report import LearnerRecord, write_learner_outputs, write_summary
 from ..modules.policy import load_policy, save_policy
 from .batched import BatchedLearners
 from .config import LearnerConfig
+from .lock import FolderInUse, FolderLock
 
-__all__ = ["SwingUpRun", "RunMismatch", "CheckpointError", "RUN_FORMAT", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
+__all__ = ["SwingUpRun", "RunMismatch", "CheckpointError", "CheckpointWriteError", "FolderInUse", "RUN_FORMAT",
+           "LOCK_FILE", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
 
 #: The ``"format"`` entry of a run checkpoint.
 RUN_FORMAT = "ctrnn_torchrl.run/2"
+#: The lock file a run holds in its folder while it runs (one process per folder).
+LOCK_FILE = "run.lock"
 #: The TorchRL logger backends a run writes to (``torchrl.record.loggers.get_logger``).
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 #: The package each backend needs beyond torchrl (mlflow: ``mlflow`` or ``mlflow-skinny``).
@@ -67,19 +75,25 @@ def check_logger(logger: str, n_learners: int = 1) -> None:
 _UNREAD = object()
 
 
-def _crash_point(name: str, count: int) -> None:
-    """Fault injection for the tests: ``CTRNN_TORCHRL_CRASH=<name>:<count>`` kills the process (SIGKILL) there."""
-    spec = os.environ.get("CTRNN_TORCHRL_CRASH")
-    if spec and spec == f"{name}:{count}":
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
 class RunMismatch(ValueError):
     """A checkpoint holds a run of other seeds or settings than the ones asked for."""
 
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read as a run of this package."""
+
+
+class CheckpointWriteError(WriteError):
+    """A checkpoint that could not be written (a full disk, ...): the previous one is left as it was, no ``.tmp``."""
+
+
+def _stamp(path: Path):
+    """What tells a rewritten file from the one read before: inode, size, mtime."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
 
 
 def run_spec(seeds: Sequence[int], names: Sequence[str], config: LearnerConfig, overrides: Sequence[dict]) -> dict:
@@ -199,11 +213,17 @@ class SwingUpRun:
         self.learners: BatchedLearners | None = None
         self.records: list[LearnerRecord] = []
         self.loggers: list = []
+        self._open_loggers: list = []
         self._start = 0.0
         self._last_save = 0.0
-        self._stop = False
+        self._stop: int | None = None
+        #: The signal (``signal.SIGINT`` / ``SIGTERM``) that ended the last :meth:`run` early, else ``None``.
+        self.stopped_by: int | None = None
+        #: The trials per learner in the checkpoint this process last wrote or resumed from.
+        self.saved_trial: int | None = None
         self._state = _UNREAD
-        self._saves = 0
+        self._stamp = None
+        self._lock = FolderLock(self.out, LOCK_FILE)
 
     @property
     def checkpoint(self) -> Path:
@@ -214,12 +234,17 @@ class SwingUpRun:
         """The checkpoint this run would resume from (``None`` if there is none), checked against this run's spec.
 
         Raises :class:`CheckpointError` or :class:`RunMismatch` without changing anything in the folder.
+        The logger is part of a run's identity: a resume with another one is refused.
         """
-        if not self.checkpoint.exists():
+        self._stamp = _stamp(self.checkpoint)
+        if self._stamp is None:
             self._state = None
             return None
         state = read_checkpoint(self.checkpoint)
         diff = _differences(state["spec"], self.spec)
+        saved_logger = state.get("logger_type", "csv")
+        if saved_logger != self.logger_type:
+            diff.append(f"logger: checkpoint {saved_logger!r}, command {self.logger_type!r}")
         if diff:
             raise RunMismatch(
                 f"{self.checkpoint} holds a run with other settings ({'; '.join(diff)}); only --max-trials and the "
@@ -228,9 +253,23 @@ class SwingUpRun:
         self._state = state
         return state
 
-    def open(self) -> None:
-        """Builds the learners, then resumes from the checkpoint (checked first) or starts afresh."""
-        state = self._state if self._state is not _UNREAD else self.check_resumable()
+    def open(self, *, wait: float = 0.0) -> None:
+        """Takes the folder's lock, builds the learners, then resumes from the checkpoint (checked first) or starts afresh.
+
+        Raises :class:`FolderInUse` (naming the holder's pid) if another process runs in the
+        folder, after ``wait`` seconds of trying; the lock is held until :meth:`close`
+        (:meth:`finish` closes) or the process ends.
+        """
+        self._lock.acquire(wait=wait)
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        fresh = self._state is not _UNREAD and _stamp(self.checkpoint) == self._stamp  # unchanged since checked
+        state = self._state if fresh else self.check_resumable()
         self._state = _UNREAD  # the learners hold it from here
         self.learners = BatchedLearners(self.seeds, self.config, self.overrides, native=self.native,
                                         evaluate_every_update=True)
@@ -249,9 +288,12 @@ class SwingUpRun:
                                       f"the run anew.") from None
             self.records = state["records"]
             wall0 = float(state["wall_s"])
-            logger_states = state["loggers"] if state.get("logger_type") == self.logger_type else [None] * len(self.names)
+            self.saved_trial = self.learners.trial
+            # the logs of this folder, wherever the checkpoint was written (a moved or copied folder)
+            logger_states = [{**s, "log_dir": str(logs), "exp_name": name} for s, name in zip(state["loggers"], self.names)]
         self.out.mkdir(parents=True, exist_ok=True)
         self.loggers = [self._make_logger(name, s) for name, s in zip(self.names, logger_states)]
+        self._open_loggers = list(self.loggers)
         if state is not None and self.logger_type == "csv":
             for lg in self.loggers:
                 _rewrite_csv(lg)
@@ -292,10 +334,7 @@ class SwingUpRun:
         for k, rec in enumerate(self.records):
             rec.record(trial, result, k, wall, collect_s=result["collect_s"], train_s=result["train_s"])
             balanced.append(rec.record_eval(learners.trial, evaluation[k], learners.params[k], wall, eval_s))
-        updates = learners.trial // learners.trials_per_update
-        for k, (lg, rec) in enumerate(zip(self.loggers, self.records)):
-            if k == len(self.loggers) // 2:
-                _crash_point("logs", updates)  # half the learners' rows written
+        for lg, rec in zip(self.loggers, self.records):
             for key, value in rec.scalars().items():
                 lg.log_scalar(key, value, step=learners.trial)
         result["balanced"] = balanced
@@ -312,10 +351,16 @@ class SwingUpRun:
             on_update: Callable[[dict], None] | None = None) -> None:
         """Updates until ``max_trials`` trials per learner (or every learner balanced / held), checkpointing as it goes.
 
-        SIGINT and SIGTERM end the run at the next update boundary, after a checkpoint (handlers are
-        installed from the main thread only). ``on_update(result)``, if given, is called after each
-        update with :meth:`step`'s result, once the checkpoint (every ``checkpoint_every`` seconds and
-        after the last update) is written; ``result["saved"]`` says whether it holds this update.
+        Whole updates are run: a learner of ``trials_per_update`` K stops at the first
+        multiple of K at or beyond ``max_trials``. SIGINT and SIGTERM end the run at the
+        next update boundary, after a checkpoint, and set :attr:`stopped_by` (a second
+        signal raises ``KeyboardInterrupt`` at once, the update under way not saved);
+        handlers are installed from the main thread only. ``on_update(result)``, if
+        given, is called after each update with :meth:`step`'s result, once the
+        checkpoint (every ``checkpoint_every`` seconds and after the last update) is
+        written; ``result["saved"]`` says whether it holds this update. The run ends
+        with a checkpoint of its last update, unless it failed inside an update or a
+        checkpoint.
         """
         if not isinstance(max_trials, int) or max_trials < 1:
             raise ValueError(f"max_trials must be a positive int, got {max_trials!r}.")
@@ -325,25 +370,32 @@ class SwingUpRun:
 
             bar = tqdm(initial=min(self.learners.trial, max_trials), total=max_trials, desc="trials per learner")
         previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        self._stop = self.stopped_by = None
 
         def stop(signum, frame):
-            self._stop = True
+            if self._stop is not None:  # a second signal: out now, without this update
+                raise KeyboardInterrupt
+            self._stop = signum
 
         for sig in previous:
             try:
                 signal.signal(sig, stop)
             except ValueError:  # not the main thread
                 pass
-        saved = False
+        saved, whole = False, True  # whole: the state is of whole updates, safe to save
         try:
-            while not self._stop and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
+            while self._stop is None and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
                 t0 = time.perf_counter()
                 before = self.learners.trial
+                whole = False
                 result = self.step()
+                whole = True
                 saved = (time.perf_counter() - self._last_save >= self.checkpoint_every
                          or self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold))
                 if saved:
+                    whole = False
                     self.save()
+                    whole = True
                 result["saved"] = saved
                 if on_update is not None:
                     on_update(result)
@@ -354,6 +406,7 @@ class SwingUpRun:
                                     learned=sum(r.learned_balance for r in self.records),
                                     holds=sum(r.success for r in self.records), best_eval=f"{best:.1f}",
                                     s_per_update=f"{time.perf_counter() - t0:.3f}")
+            self.stopped_by = self._stop
         finally:
             for sig, handler in previous.items():
                 try:
@@ -362,24 +415,29 @@ class SwingUpRun:
                     pass
             if bar is not None:
                 bar.close()
-            if not saved:  # stopped or failed before the last update's checkpoint, or nothing to do
+            if whole and not saved:  # stopped before the last update's checkpoint, or nothing to do
                 self.save()
 
     # ------------------------------------------------------------------ saving
     def save(self) -> None:
-        """Writes the checkpoint atomically (a kill during the write leaves the previous one)."""
-        extra = {
+        """Writes the checkpoint atomically (a kill or a full disk during the write leaves the previous one).
+
+        Raises :class:`CheckpointWriteError` naming the file and the cause, with no ``.tmp`` left.
+        """
+        state = {
+            "learners": self.learners.state_dict(),
             "format": RUN_FORMAT,
             "spec": self.spec,
             "records": self.records,
             "wall_s": self.wall,
             "logger_type": self.logger_type,
-            "loggers": [lg.state_dict() for lg in self.loggers],
+            # no paths: a resume rebuilds the loggers on its own folder's logs/
+            "loggers": [{**lg.state_dict(), "log_dir": "logs"} for lg in self.loggers],
         }
-        self.learners.save(self.checkpoint, extra)
+        save_atomically(state, self.checkpoint, what="checkpoint", error=CheckpointWriteError,
+                        advice=": free some space (or mend the cause), then run the same command again to resume")
         self._last_save = time.perf_counter()
-        self._saves += 1
-        _crash_point("save", self._saves)
+        self.saved_trial = self.learners.trial
 
     def finish(self) -> str:
         """The final noise-free runs (robust balance), then every output; returns ``summary.md``'s text."""
@@ -408,9 +466,21 @@ class SwingUpRun:
                 # the saved file, which carries the learner's name and its env (integrator, observation)
                 write_swingup_gif(load_policy(target / "policy.pt"), target / "swingup.gif", seconds=20.0)
         text = write_summary(self.records, self.out / "summary.md", config=self.config)
-        for lg in self.loggers:
-            _close(lg)
+        self.close()
         return text
+
+    def close(self) -> None:
+        """Closes the loggers and releases the folder's lock (:meth:`finish` does; again a no-op)."""
+        loggers, self._open_loggers = self._open_loggers, []
+        for lg in loggers:
+            _close(lg)
+        self._lock.release()
+
+    def __enter__(self) -> "SwingUpRun":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -11,10 +11,11 @@ the trials on a local Ray or on a cluster (``address``) and writes one
 ``summary.md`` over all the learners, with a row per setting. Layout::
 
     <out>/sweep.json                    what the sweep trains (checked on a resume)
+    <out>/sweep.lock                    held by the sweep's driver while it runs (one driver per folder)
     <out>/summary.md                    every learner, a row per setting
     <out>/tune/                         the Tune experiment (Tuner.restore resumes it)
     <out>/tune/<setting>/               one Tune trial: Tune's result.json, progress.csv, and
-                                        the SwingUpRun: checkpoint.pt, logs/, seed<N>_<setting>/...
+                                        the SwingUpRun: checkpoint.pt, run.lock, logs/, seed<N>_<setting>/...
 
 Resuming: a sweep stopped at any moment (Ctrl-C, a killed driver, a lost node)
 continues when run again with the same ``out``: Tune restores the experiment
@@ -46,9 +47,11 @@ from typing import Sequence
 
 import torch
 
+from .._io import save_atomically
 from ..analysis.report import LearnerRecord, write_summary
 from .config import LearnerConfig
-from .run import CheckpointError, RunMismatch, SwingUpRun, _crash_point, _differences, check_logger, run_spec
+from .lock import FolderLock
+from .run import CheckpointError, RunMismatch, SwingUpRun, _differences, check_logger, run_spec
 
 __all__ = ["RaySweep", "SweepError", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT", "EXPERIMENT"]
 
@@ -58,6 +61,11 @@ SWEEP_FORMAT = "ctrnn_torchrl.sweep/1"
 EXPERIMENT = "tune"
 #: The records of a finished trial (after its final noise-free runs), in the trial's folder.
 RECORDS = "records.pt"
+#: The lock file the sweep's driver holds in the sweep's folder.
+LOCK_FILE = "sweep.lock"
+#: Seconds a trial waits for its folder's lock: a trial restarted (a lost worker, a resumed sweep)
+#: while the process that ran it before still winds down waits for that one to end.
+TRIAL_LOCK_WAIT = 120.0
 
 
 class SweepError(RuntimeError):
@@ -154,7 +162,7 @@ def train_setting(config: dict, options: dict) -> None:
     run = SwingUpRun(folder, trial.seeds, options["config"], trial.overrides, trial.names, progress=False,
                      **options["run"])
     run.check_resumable()
-    run.open()
+    run.open(wait=float(options.get("lock_wait", TRIAL_LOCK_WAIT)))  # held to the end of the trial
 
     def report(result: dict) -> None:
         metrics = progress_metrics(run, result)
@@ -165,28 +173,14 @@ def train_setting(config: dict, options: dict) -> None:
             (Path(tmp) / "progress.json").write_text(json.dumps({"trials": run.trial, "state": "../checkpoint.pt"}))
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(tmp))
 
-    run.run(int(budget["max_trials"]), until_balanced=bool(budget["until_balanced"]),
-            until_hold=bool(budget["until_hold"]), on_update=report)
-    run.finish()
-    tmp = folder / (RECORDS + ".tmp")
-    torch.save({"format": SWEEP_FORMAT, "budget": dict(budget), "trials": run.trial, "records": run.records}, tmp)
-    os.replace(tmp, folder / RECORDS)
-
-
-def _crash_callbacks() -> list:
-    """Fault injection for the tests: ``CTRNN_TORCHRL_CRASH=results:<n>`` SIGKILLs the driver at Tune's n-th result."""
-    if not os.environ.get("CTRNN_TORCHRL_CRASH", "").startswith("results:"):
-        return []
-    from ray import tune
-
-    class CrashAtResult(tune.Callback):
-        results = 0
-
-        def on_trial_result(self, iteration, trials, trial, result, **info) -> None:
-            self.results += 1
-            _crash_point("results", self.results)
-
-    return [CrashAtResult()]
+    try:
+        run.run(int(budget["max_trials"]), until_balanced=bool(budget["until_balanced"]),
+                until_hold=bool(budget["until_hold"]), on_update=report)
+        run.finish()
+        save_atomically({"format": SWEEP_FORMAT, "budget": dict(budget), "trials": run.trial, "records": run.records},
+                        folder / RECORDS, what="trial's records")
+    finally:
+        run.close()
 
 
 def _last_line(err: BaseException) -> str:
@@ -259,6 +253,7 @@ class RaySweep:
                             "write_figures": write_figures, "gifs": gifs}
         self.threads, self.max_failures, self.verbose = threads, max_failures, verbose
         self._saved: dict | None = None
+        self._lock = FolderLock(self.out, LOCK_FILE)
 
     @property
     def experiment(self) -> Path:
@@ -295,6 +290,8 @@ class RaySweep:
             raise CheckpointError(f"{self.sweep_file}: not a sweep of this version (expected format "
                                   f"{SWEEP_FORMAT!r}); {advice}.")
         diff = _differences(saved["spec"], self.spec)
+        if "logger" in saved and saved["logger"] != self.run_options["logger"]:
+            diff.append(f"logger: checkpoint {saved['logger']!r}, command {self.run_options['logger']!r}")
         if diff:
             raise RunMismatch(
                 f"{self.out} holds a sweep with other settings ({'; '.join(diff)}); only --max-trials and the "
@@ -302,7 +299,7 @@ class RaySweep:
             )
         for t in self.trials:  # each trial's checkpoint, as its SwingUpRun will check it
             SwingUpRun(self.trial_folder(t.label), t.seeds, self.config, t.overrides, t.names,
-                       progress=False).check_resumable()
+                       logger=self.run_options["logger"], progress=False).check_resumable()
         self._saved = saved
         return True
 
@@ -314,7 +311,8 @@ class RaySweep:
     def _write_sweep_file(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         tmp = self.sweep_file.with_name(self.sweep_file.name + ".tmp")
-        tmp.write_text(json.dumps({"format": SWEEP_FORMAT, "spec": self.spec, "budget": self.budget}, indent=1))
+        tmp.write_text(json.dumps({"format": SWEEP_FORMAT, "spec": self.spec, "budget": self.budget,
+                                   "logger": self.run_options["logger"]}, indent=1))
         os.replace(tmp, self.sweep_file)
 
     def fit(self, *, address: str | None = None, num_cpus: int | None = None) -> str:
@@ -323,8 +321,16 @@ class RaySweep:
         Joins the Ray cluster at ``address`` (``ray start --head`` prints it; ``"auto"``: the one on
         this machine), else starts a local Ray with ``num_cpus`` (default: this machine's cores) and
         stops it at the end. A Ray already initialised in this process is used as it is.
-        Raises :class:`SweepError` if a trial did not finish (run again to resume it).
+        Raises :class:`SweepError` if a trial did not finish (run again to resume it), and
+        :class:`~ctrnn_torchrl.learners.lock.FolderInUse` if another driver runs in ``out``.
         """
+        self._lock.acquire()
+        try:
+            return self._fit(address=address, num_cpus=num_cpus)
+        finally:
+            self._lock.release()
+
+    def _fit(self, *, address: str | None, num_cpus: int | None) -> str:
         if self._saved is None and self.sweep_file.exists():
             self.check_resumable()
         import ray
@@ -356,7 +362,7 @@ class RaySweep:
                     param_space={"setting": tune.grid_search([t.label for t in self.trials])},
                     tune_config=tune.TuneConfig(trial_dirname_creator=_trial_label, trial_name_creator=_trial_label),
                     run_config=tune.RunConfig(
-                        name=EXPERIMENT, storage_path=str(self.out), verbose=self.verbose, callbacks=_crash_callbacks(),
+                        name=EXPERIMENT, storage_path=str(self.out), verbose=self.verbose,
                         failure_config=tune.FailureConfig(max_failures=self.max_failures),
                         checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
                     ),
