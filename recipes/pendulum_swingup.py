@@ -16,7 +16,11 @@ what it would alone.
 
 A run killed at any moment resumes from its last checkpoint when started again
 with the same command and ``--out`` (only ``--max-trials`` and ``--until-*``
-may change). Per learner it writes ``metrics.json``, the paper's figures,
+may change); a folder moved or copied resumes into itself. One process at a
+time runs in a folder (``run.lock``): a second one is refused, naming the
+first one's pid. Ctrl-C (SIGINT) or SIGTERM stops the run after the update
+under way, with a checkpoint, a line saying where it stopped and how to resume,
+no outputs, and exit status 130 / 143. Per learner it writes ``metrics.json``, the paper's figures,
 ``policy.pt`` (the best noise-free network; ``ctrnn_torchrl.load_policy``
 reads it), ``final_policy.pt``, ``swingup.gif`` and the logs; ``summary.md``
 over the learners.
@@ -24,14 +28,21 @@ over the learners.
 from __future__ import annotations
 
 import argparse
+import os
+import shlex
+import signal
 import sys
 from pathlib import Path
 
 import torch
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch, SwingUpRun
-from ctrnn_torchrl.learners.cli import add_arguments, add_output_arguments, check_output_arguments, parse_learners
-from ctrnn_torchrl.learners.run import check_logger
+from ctrnn_torchrl.learners.cli import (
+    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners,
+)
+from ctrnn_torchrl.learners.run import FolderInUse, check_logger
+
+PROG = "pendulum_swingup.py"
 
 
 def build(argv: list[str] | None = None):
@@ -51,6 +62,7 @@ def build(argv: list[str] | None = None):
         check_logger(args.logger, len(seeds))
     except (ImportError, ValueError) as err:
         parser.error(f"--logger {args.logger}: {err}")
+    check_out(parser, args.out)
     run = SwingUpRun(
         args.out, seeds, config, overrides, names, logger=args.logger,
         checkpoint_every=args.checkpoint_every, write_figures=not args.no_figures, gifs=not args.no_gif,
@@ -58,20 +70,59 @@ def build(argv: list[str] | None = None):
     return args, run
 
 
+def resume_command(argv: list[str]) -> str:
+    """The command that resumes this run: this recipe with the same arguments."""
+    here = Path(__file__).resolve()
+    shown = os.path.relpath(here) if not os.path.relpath(here).startswith("..") else str(here)
+    return shlex.join(["python", shown, *argv])
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args, run = build(argv)
     torch.set_num_threads(args.threads)
     try:
         resumed = run.check_resumable()
     except (CheckpointError, RunMismatch) as err:
-        print(f"pendulum_swingup.py: error: {err}", file=sys.stderr)
+        print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
-    run.open()
-    if resumed is not None:
-        print(f"resuming {args.out} at trial {run.trial}", file=sys.stderr)
-    run.run(args.max_trials, until_balanced=args.until_balanced, until_hold=args.until_hold)
-    print(run.finish())
-    return 0
+    try:
+        run.open()
+    except FolderInUse as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"{PROG}: error: {_os_error(err)}", file=sys.stderr)
+        return 1
+    try:
+        if resumed is not None:
+            print(f"resuming {args.out} at trial {run.trial}", file=sys.stderr)
+        run.run(args.max_trials, until_balanced=args.until_balanced, until_hold=args.until_hold)
+        if run.stopped_by is not None:  # SIGINT / SIGTERM: a checkpoint, no outputs
+            print(f"{PROG}: stopped by {signal.Signals(run.stopped_by).name} at trial {run.trial} of "
+                  f"{args.max_trials} per learner (checkpoint {run.checkpoint}; no outputs written): resume with "
+                  f"{resume_command(argv)}", file=sys.stderr)
+            return 128 + run.stopped_by
+        print(run.finish())
+        return 0
+    except KeyboardInterrupt:  # a second Ctrl-C: out at once, the update under way lost
+        held = (f"the checkpoint holds trial {run.saved_trial} of {args.max_trials}" if run.saved_trial is not None
+                else "no checkpoint written yet")
+        print(f"{PROG}: interrupted at once ({held}; no outputs written): resume with {resume_command(argv)}",
+              file=sys.stderr)
+        return 128 + signal.SIGINT
+    except OSError as err:  # a full disk, a folder gone: the last checkpoint is intact
+        print(f"{PROG}: error: {_os_error(err)}", file=sys.stderr)
+        return 1
+    finally:
+        run.close()
+
+
+def _os_error(err: OSError) -> str:
+    """An OS error in one line: the file and the cause."""
+    if err.filename is not None and err.strerror:
+        return f"{err.filename}: {err.strerror}"
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
 if __name__ == "__main__":

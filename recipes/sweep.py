@@ -14,7 +14,8 @@ holds every learner, with a row per setting.
 
 A sweep stopped at any moment resumes when run again with the same command and
 ``--out`` (Tune restores the experiment, each trial resumes from its own
-checkpoint; only ``--max-trials`` and ``--until-*`` may change). On a cluster
+checkpoint; only ``--max-trials`` and ``--until-*`` may change; one driver at
+a time per ``--out``, ``sweep.lock``). On a cluster
 (``docs/sweeps.md``) ``--out`` must be a folder every machine sees at the same path.
 """
 from __future__ import annotations
@@ -25,8 +26,10 @@ import sys
 from pathlib import Path
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch
-from ctrnn_torchrl.learners.cli import add_arguments, add_output_arguments, check_output_arguments, parse_learners
-from ctrnn_torchrl.learners.run import check_logger
+from ctrnn_torchrl.learners.cli import (
+    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners,
+)
+from ctrnn_torchrl.learners.run import FolderInUse, check_logger
 from ctrnn_torchrl.learners.sweep import RaySweep, SweepError
 
 
@@ -65,6 +68,7 @@ def build(argv: list[str] | None = None):
         parser.error(f"--logger {args.logger}: {err}")
     if importlib.util.find_spec("ray") is None:
         parser.error('Ray Tune is not installed: pip install -e ".[ray]" (or pip install "ray[tune]")')
+    check_out(parser, args.out)
     sweep = RaySweep(
         args.out, config, seeds, overrides, names, max_trials=args.max_trials, until_balanced=args.until_balanced,
         until_hold=args.until_hold, logger=args.logger, checkpoint_every=args.checkpoint_every,
@@ -87,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConnectionError as err:
         print(f"sweep.py: error: cannot join the Ray cluster at {args.address}: {err}", file=sys.stderr)
         return 1
+    except FolderInUse as err:
+        print(f"sweep.py: error: {err}", file=sys.stderr)
+        return 2
     except SweepError as err:
         print(f"sweep.py: error: {err}", file=sys.stderr)
         return 1

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from .._io import write_text_atomically
 from . import figures
 from .metrics import is_balanced, is_hold, linear_r2, pearson, value_max
 
@@ -242,10 +243,8 @@ def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike, *, figu
 
 
 def _write_text(path: Path, text: str) -> None:
-    """Writes a text file atomically (a kill leaves the old file or the new one, never half of one)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Writes a text file atomically (a kill or a full disk leaves the old file or the new one, never half of one)."""
+    write_text_atomically(path, text)
 
 
 def quantile(values: list[float], q: float) -> float | None:

@@ -11,11 +11,14 @@ from __future__ import annotations
 import argparse
 import ast
 import itertools
+import os
 import re
+import sys
+from pathlib import Path
 
 from .config import PER_LEARNER, PRESETS, LearnerConfig
 
-__all__ = ["add_arguments", "parse_learners", "parse_seeds"]
+__all__ = ["add_arguments", "parse_learners", "parse_seeds", "check_out", "out_problem"]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -131,6 +134,45 @@ def check_output_arguments(parser: argparse.ArgumentParser, args: argparse.Names
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
 
 
+def out_problem(path: str | os.PathLike) -> str | None:
+    """Why a run could not write its folder ``path``, in a few words (``None``: it can), changing nothing.
+
+    The folder itself if it exists, else its nearest existing parent: it must be a folder, on a
+    file system that is not mounted read-only, writable by this user.
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> notes = pathlib.Path(tempfile.mkdtemp()) / "notes.txt"
+        >>> _ = notes.write_text("")
+        >>> out_problem(notes / "run").endswith("notes.txt exists and is not a folder")
+        True
+        >>> out_problem(notes.parent / "new" / "run") is None
+        True
+    """
+    path = Path(path)
+    probe = path.absolute()
+    while not probe.exists() and probe != probe.parent:  # the nearest existing folder, to be written in
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} exists and is not a folder"
+    try:
+        read_only = bool(os.statvfs(probe).f_flag & os.ST_RDONLY)
+    except (AttributeError, OSError):  # no statvfs (Windows)
+        read_only = False
+    if read_only:
+        return f"{probe} is on a read-only file system"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"{probe} is not writable by this user (permission denied)"
+    return None
+
+
+def check_out(parser: argparse.ArgumentParser, path: str | os.PathLike, flag: str = "--out") -> None:
+    """An argparse error (exit 2) if the run's folder ``path`` cannot be written (:func:`out_problem`)."""
+    problem = out_problem(path)
+    if problem is not None:
+        parser.error(f"{flag} {path}: cannot write the run there: {problem}")
+
+
 def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """``(config, learner_seeds, overrides, names, settings)`` from :func:`add_arguments`'s flags.
 
@@ -160,6 +202,14 @@ def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
         config = PRESETS[args.preset].replace(**changes)
     except (ValueError, TypeError) as err:
         parser.error(f"--set {' '.join(args.set)}: {err}")
+    k = config.trials_per_update
+    if args.max_trials < k:
+        parser.error(f"--max-trials {args.max_trials}: less than one update, which runs trials_per_update={k} "
+                     f"trials per learner: ask for at least {k}")
+    if args.max_trials % k:
+        whole = -(-args.max_trials // k) * k
+        print(f"note: --max-trials {args.max_trials} is not a whole number of updates of {k} trials: each learner "
+              f"runs {whole}", file=sys.stderr)
     grid = {}
     for item in args.sweep:
         try:

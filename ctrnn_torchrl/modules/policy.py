@@ -7,6 +7,7 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictSequential
 
+from .._io import save_atomically
 from .cell import CTRNNCell
 from .ctrnn import CTRNNModule
 from .head import ActorCriticHead
@@ -23,7 +24,8 @@ def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metada
     The file holds the network's sizes and settings, its weights, the head's
     units and action range, and ``metadata`` (e.g. the learner's seed, the
     trial it was taken at, its noise-free return); :func:`load_policy` reads it
-    back. Written atomically: a kill during the write leaves the previous file.
+    back. Written atomically: a kill or a full disk during the write leaves the previous file
+    (and :class:`~ctrnn_torchrl._io.WriteError` says so in one line).
     """
     module, head = policy[0], policy[1]
     if not isinstance(module, CTRNNModule) or not isinstance(head, ActorCriticHead):
@@ -48,10 +50,7 @@ def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metada
         },
         "metadata": dict(metadata or {}),
     }
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_atomically(state, Path(path), what="policy file")
 
 
 def load_policy(path: str | os.PathLike) -> TensorDictSequential:
