@@ -47,3 +47,39 @@ def test_value_max_ignores_steps_past_the_end():
     value = torch.tensor([0.2, 0.7, 0.5, 0.9])
     mask = torch.tensor([True, True, True, False])
     assert value_max(value, mask) == (pytest.approx(0.7), 1)
+
+
+def test_linear_r2_is_the_same_to_the_bit_whatever_the_threads():
+    """metrics.json's speed_r2 of identical runs was not byte-identical: lstsq's last digits follow the threads."""
+    from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
+
+    threads = torch.get_num_threads()
+    learners = BatchedLearners([0, 1, 2], LearnerConfig(epochs=1, trials_per_update=2))
+    learners.run_trial()
+    trials = learners.evaluate()  # a network's noise-free trial: theta, its context units, the true speed
+    try:
+        for k in range(3):
+            x = torch.cat([trials[k]["next", "truth", "theta"], trials[k]["ctrnn_context"]], -1)
+            y = trials[k]["next", "truth", "theta_dot"].squeeze(-1)
+            got = set()
+            for n in (1, 2, 3, 4):
+                torch.set_num_threads(n)
+                got.add(linear_r2(x, y))
+            assert len(got) == 1, (k, got)
+            design = torch.cat([x.double(), torch.ones(len(y), 1, dtype=torch.float64)], -1)  # the same fit, by lstsq
+            fit = design @ torch.linalg.lstsq(design, y.double().unsqueeze(-1)).solution
+            assert got.pop() == pytest.approx(1 - float((y - fit.squeeze(-1)).var() / y.double().var()), abs=1e-9)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_linear_r2_leaves_out_columns_that_add_no_direction():
+    t = torch.linspace(0, 6, 120, dtype=torch.float64)
+    speed = torch.sin(3 * t) + 0.3 * torch.cos(5 * t)
+    units = torch.stack([torch.sin(3 * t), torch.cos(t)], -1)
+    alone = linear_r2(units, speed)
+    assert 0.5 < alone < 1.0
+    # a constant unit and one that is a sum of the others: no new direction
+    redundant = torch.cat([units, torch.ones(120, 1, dtype=torch.float64), 2 * units[:, :1] - units[:, 1:]], -1)
+    assert linear_r2(redundant, speed) == pytest.approx(alone, abs=1e-12)
+    assert math.isnan(linear_r2(units, torch.ones(120)))

@@ -136,11 +136,47 @@ def linear_r2(x: torch.Tensor, y: torch.Tensor) -> float:
 
     How much of the hidden speed the network holds, spread over several units:
     ``linear_r2(context, theta_dot)`` where no one unit's :func:`pearson` r is high.
+
+    Reproducible to the bit (``metrics.json`` is, between identical runs): float64,
+    modified Gram-Schmidt on the centred columns with exactly rounded sums
+    (``math.fsum``), no BLAS or LAPACK, whose results change with the thread count
+    (``torch.linalg.lstsq`` did, in the last digits). A column that adds no direction
+    (constant, or a combination of the others to float64 precision) is left out,
+    as ``lstsq``'s rank-revealing driver does. ``nan`` for a constant ``y``.
+
+    Examples:
+        >>> t = torch.linspace(0, 6, 120)
+        >>> round(linear_r2(torch.stack([t.sin(), t.cos()], -1), 2 * t.sin() - t.cos() + 3), 12)
+        1.0
+        >>> linear_r2(torch.ones(120, 1), t) == 0.0  # a constant explains nothing
+        True
     """
-    x, y = x.double(), y.double()
-    design = torch.cat([x, torch.ones_like(y).unsqueeze(-1)], -1)
-    fit = design @ torch.linalg.lstsq(design, y.unsqueeze(-1)).solution
-    return 1.0 - float((y - fit.squeeze(-1)).var() / y.var())
+    columns = x.double().reshape(x.shape[0], -1).T.tolist()
+    residual = _centred(y.double().reshape(-1).tolist())
+    total = math.fsum(v * v for v in residual)
+    if not total > 0:
+        return math.nan
+    tolerance = max(len(residual), len(columns) + 1) * 2.220446049250313e-16  # float64 eps, as lstsq's rcond
+    basis: list[list[float]] = []
+    for column in columns:
+        q = _centred(column)
+        size = math.sqrt(math.fsum(v * v for v in q))
+        for b in basis:
+            c = math.fsum(u * v for u, v in zip(b, q))
+            q = [v - c * u for u, v in zip(b, q)]
+        norm = math.sqrt(math.fsum(v * v for v in q))
+        if not norm > tolerance * size:
+            continue
+        q = [v / norm for v in q]
+        basis.append(q)
+        c = math.fsum(u * v for u, v in zip(q, residual))
+        residual = [v - c * u for u, v in zip(q, residual)]
+    return 1.0 - math.fsum(v * v for v in residual) / total
+
+
+def _centred(values: list[float]) -> list[float]:
+    mean = math.fsum(values) / len(values)
+    return [v - mean for v in values]
 
 
 def value_max(value: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
