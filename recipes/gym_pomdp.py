@@ -46,9 +46,9 @@ from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
 from ctrnn_torchrl.analysis.metrics import trial_mask
-from ctrnn_torchrl.envs import REWARD_RANGES, gym_spec, make_gym_env
+from ctrnn_torchrl.envs import REWARD_RANGES, check_hide, gym_spec, make_gym_env
 from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
-from ctrnn_torchrl.learners.cli import parse_ints
+from ctrnn_torchrl.learners.cli import check_out, parse_ints
 
 #: The published recurrent baseline on the same task (rl-baselines3-zoo, benchmark.md).
 ANCHOR = {
@@ -188,14 +188,14 @@ _signed_ints = functools.partial(parse_ints, negative=True)
 
 
 def parse_set(items: Sequence[str]) -> dict:
-    """``["epochs=10", "train_on=recent", "threshold_window=None"]`` -> LearnerConfig changes."""
+    """``["epochs=10", "train_on=recent", "threshold_window=None"]`` -> LearnerConfig changes (``ValueError`` naming a bad item)."""
     defaults = LearnerConfig()
     names = [f.name for f in dataclasses.fields(LearnerConfig)]
     changes = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep or name not in names:
-            raise SystemExit(f"--set expects NAME=VALUE, NAME one of {', '.join(names)}; got {item!r}")
+            raise ValueError(f"expects NAME=VALUE, NAME one of {', '.join(names)}; got {item!r}")
         kind = type(getattr(defaults, name))
         try:
             if value == "None":
@@ -205,7 +205,7 @@ def parse_set(items: Sequence[str]) -> dict:
             else:
                 changes[name] = kind(value)
         except (KeyError, ValueError):
-            raise SystemExit(f"--set {name}: expected a {kind.__name__} (or None), got {value!r}") from None
+            raise ValueError(f"{name}: expected a {kind.__name__} (or None), got {value!r}") from None
     return changes
 
 
@@ -225,18 +225,43 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-starts", type=int, default=5, help="noise-free evaluation episodes (default 5)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = parser.parse_args(argv)
+    # every error below is an argparse error (exit 2, one line) before any learner or folder is made
     if args.max_trials < 1 or args.last < 1 or args.eval_starts < 0:
         parser.error("need --max-trials >= 1, --last >= 1 and --eval-starts >= 0.")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
+        parser.error(f"--seeds: distinct seeds >= 0, got {args.seeds}")
     torch.set_num_threads(args.threads)
 
-    changes = parse_set(args.set)
+    try:
+        changes = parse_set(args.set)
+    except ValueError as err:
+        parser.error(f"--set: {err}")
     if args.max_steps is not None:
         changes["max_steps"] = args.max_steps
-    config = DEFAULT_CONFIG.replace(**changes)
+    try:
+        config = DEFAULT_CONFIG.replace(**changes)
+    except (ValueError, TypeError) as err:
+        parser.error(f"--set {' '.join(args.set)}: {err}")
     if config.trials_per_update != 1:
         parser.error(f"trials_per_update={config.trials_per_update}: this recipe's Gymnasium envs run one trial "
                      "per learner (batch size (num_envs,)); only 1 is supported here.")
-    reward_range = args.reward_range or REWARD_RANGES.get(gym_spec(args.env_id).id)  # as make_gym_env looks it up
+    try:
+        spec = gym_spec(args.env_id)
+    except ValueError as err:
+        parser.error(f"--env-id: {err}")
+    try:
+        args.hide = check_hide(args.env_id, args.hide)
+    except ValueError as err:
+        parser.error(f"--hide {','.join(map(str, args.hide))}: {err}")
+    reward_range = args.reward_range or REWARD_RANGES.get(spec.id)  # as make_gym_env looks it up
+    try:  # one task, built and dropped: what the learners' envs would refuse (bounds, action, steps)
+        make_gym_pomdp_env(1, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,
+                           reward_range=reward_range).close()
+    except (ValueError, TypeError) as err:
+        parser.error(f"--env-id {args.env_id}: {' '.join(str(err).split())}")  # a spec's repr spans lines
+    check_out(parser, args.out)
     factory = functools.partial(
         make_gym_pomdp_env, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,
         reward_range=reward_range, seeds=args.seeds,

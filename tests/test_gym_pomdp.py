@@ -92,10 +92,41 @@ def test_recipe_smoke(tmp_path):
 
 
 def test_recipe_cli_errors(tmp_path, capsys):
-    with pytest.raises(SystemExit, match="NAME=VALUE"):
-        gym_pomdp.main(["--set", "no_such_field=1", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="expected a int"):
-        gym_pomdp.main(["--set", "epochs=ten", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit):
-        gym_pomdp.main(["--set", "trials_per_update=4", "--out", str(tmp_path)])
-    assert "trials_per_update=4" in capsys.readouterr().err
+    for argv, message in [(["--set", "no_such_field=1"], "NAME=VALUE"), (["--set", "epochs=ten"], "expected a int"),
+                          (["--set", "trials_per_update=4"], "trials_per_update=4"),
+                          (["--env-id", "NoSuchTask-v0"], "--env-id: env_id 'NoSuchTask-v0'"),
+                          (["--seeds", "-1"], "--seeds"), (["--max-steps", "300"], "time limit")]:
+        with pytest.raises(SystemExit) as exit_info:
+            gym_pomdp.main([*argv, "--out", str(tmp_path / "never")])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert message in err[-1] and not any("Traceback" in line for line in err), (argv, err)
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize("hide, message", [
+    ("99", "index 99 is out of range for Pendulum-v1's observation of size 3"),
+    ("-4", "index -4 is out of range for Pendulum-v1's observation of size 3"),
+    ("0,1,2", "hides every entry of Pendulum-v1's observation of size 3"),
+])
+def test_a_bad_hide_is_an_argparse_error_before_anything_is_built(tmp_path, capsys, monkeypatch, hide, message):
+    """5. --hide 99 or 0,1,2: an IndexError / ValueError traceback from the learners' envs."""
+    monkeypatch.setattr(gym_pomdp, "BatchedLearners", lambda *a, **k: pytest.fail("learners built"))
+    with pytest.raises(SystemExit) as exit_info:
+        gym_pomdp.main(["--hide", hide, "--out", str(tmp_path / "never")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert f"--hide {hide}: hide" in err[-1] and message in err[-1] and not any("Traceback" in e for e in err)
+    assert not (tmp_path / "never").exists()
+
+
+def test_check_hide_names_the_index_and_the_size():
+    from ctrnn_torchrl.envs import check_hide
+
+    assert check_hide("CartPole-v1", [3, 1, -1]) == [3, 1]  # non-negative, each once
+    with pytest.raises(ValueError, match=r"hide index 4 is out of range for CartPole-v1's observation of size 4"):
+        check_hide("CartPole-v1", [1, 4])
+    with pytest.raises(ValueError, match="not a registered Gymnasium id"):
+        check_hide("NoSuchTask-v0", [0])
+    with pytest.raises(ValueError, match="one-dimensional box observation"):
+        check_hide("FrozenLake-v1", [0])

@@ -11,7 +11,7 @@ from torchrl.envs import GymWrapper, InitTracker, ObservationNorm, RewardScaling
 
 from .transforms import HideObservation
 
-__all__ = ["REWARD_RANGES", "gym_spec", "make_gym_env"]
+__all__ = ["REWARD_RANGES", "check_hide", "gym_spec", "make_gym_env"]
 
 #: Per-step reward ranges of the tasks whose reward the library knows how to map to ``[0, 1]``.
 #: Pendulum-v1: ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``|theta| <= pi``,
@@ -47,6 +47,54 @@ def gym_spec(env_id: str):
         return gymnasium.spec(name)
     except gymnasium.error.Error as err:
         raise ValueError(f"env_id {env_id!r}: not a registered Gymnasium id ({err}).") from None
+
+
+def check_hide(env_id: str, hide: Sequence[int]) -> list[int]:
+    """The entries ``hide`` of ``env_id``'s observation, checked against its size: as non-negative indices, each once.
+
+    For a command line to refuse a bad ``--hide`` before it builds anything: a
+    one-line ``ValueError`` names the index and the size (an index out of range,
+    or every entry hidden), or the id (:func:`gym_spec`) or its observation (not a
+    one-dimensional box). Only the task's spaces are read (one ``gymnasium.make``,
+    closed at once); negative indices count from the end, as in
+    :class:`~ctrnn_torchrl.envs.HideObservation`.
+
+    Examples:
+        >>> check_hide("Pendulum-v1", [2]), check_hide("CartPole-v1", [1, -1]), check_hide("Pendulum-v1", [])
+        ([2], [1, 3], [])
+        >>> check_hide("Pendulum-v1", [99])
+        Traceback (most recent call last):
+        ...
+        ValueError: hide index 99 is out of range for Pendulum-v1's observation of size 3 (valid: -3 to 2).
+        >>> check_hide("Pendulum-v1", [0, 1, 2])
+        Traceback (most recent call last):
+        ...
+        ValueError: hide [0, 1, 2] hides every entry of Pendulum-v1's observation of size 3: leave at least one.
+    """
+    import gymnasium
+
+    spec = gym_spec(env_id)
+    task = gymnasium.make(spec)
+    try:
+        space = task.observation_space
+    finally:
+        task.close()
+    if not isinstance(space, gymnasium.spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"{env_id}: hiding entries needs a one-dimensional box observation, got {space}.")
+    size = int(space.shape[0])
+    out: list[int] = []
+    for i in hide:
+        if not isinstance(i, int) or isinstance(i, bool):
+            raise ValueError(f"hide index {i!r} is not an int.")
+        if not -size <= i < size:
+            raise ValueError(f"hide index {i} is out of range for {env_id}'s observation of size {size} "
+                             f"(valid: {-size} to {size - 1}).")
+        if i % size not in out:
+            out.append(i % size)
+    if out and len(out) == size:
+        raise ValueError(f"hide {list(hide)} hides every entry of {env_id}'s observation of size {size}: "
+                         f"leave at least one.")
+    return out
 
 
 def make_gym_env(
