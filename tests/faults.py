@@ -1,5 +1,6 @@
 """Fault injection from the test side: ``python tests/faults.py FAULT SCRIPT ARGS...`` runs SCRIPT as ``__main__``
-with FAULT patched into the library from outside (the package itself has no hooks for it).
+with FAULT patched into the library from outside (the package itself has no hooks for it); in a test's own
+process, ``install(FAULT, monkeypatch.setattr)``.
 
 FAULT is one of:
 
@@ -24,7 +25,8 @@ def _kill() -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-def install(fault: str) -> None:
+def install(fault: str, patch=setattr) -> None:
+    """Patches FAULT in with ``patch(owner, name, value)`` (``setattr``, or pytest's ``monkeypatch.setattr``)."""
     kind, _, arg = fault.partition(":")
     if kind == "kill-after-save":
         from ctrnn_torchrl.learners.run import SwingUpRun
@@ -37,7 +39,7 @@ def install(fault: str) -> None:
             if count[0] == int(arg):
                 _kill()
 
-        SwingUpRun.save = save
+        patch(SwingUpRun, "save", save)
     elif kind == "kill-at-log":
         from torchrl.record.loggers.csv import CSVLogger
 
@@ -49,7 +51,7 @@ def install(fault: str) -> None:
                 _kill()
             return real_log(self, key, value, step)
 
-        CSVLogger.log_scalar = log_scalar
+        patch(CSVLogger, "log_scalar", log_scalar)
     elif kind == "kill-at-result":
         from ray import tune
 
@@ -66,7 +68,7 @@ def install(fault: str) -> None:
                 getattr(super(), "__post_init__", lambda: None)()
                 self.callbacks = [*(self.callbacks or []), KillAtResult()]
 
-        tune.RunConfig = RunConfig
+        patch(tune, "RunConfig", RunConfig)
     elif kind == "enospc-at-save":
         import torch
 
@@ -85,7 +87,7 @@ def install(fault: str) -> None:
                     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
             return real_save(obj, f, *args, **kwargs)
 
-        torch.save = fake_save
+        patch(torch, "save", fake_save)
     else:
         raise SystemExit(f"faults.py: unknown fault {fault!r}")
 

@@ -1,13 +1,22 @@
-"""The swing-up recipe as a user runs it: outputs, strict resume, exact logs after a kill, every bad input refused."""
+"""The swing-up recipe as a user runs it: outputs, strict resume, exact logs after a kill, every bad input refused,
+a folder that moves, one process per folder, signals that say so, a full disk."""
+import errno
 import importlib.util
 import json
 import os
+import re
+import shlex
+import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
+
+import faults  # tests/faults.py
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "pendulum_swingup.py"
@@ -25,16 +34,48 @@ def _load():
 recipe = _load()
 
 
+def _env(env=None) -> dict:
+    # this checkout's package, not whichever one the interpreter has installed (another worktree's)
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path, **(env or {})}
+
+
 def run(out, *args, env=None, check=True, fault=None):
     launch = [str(FAULTS), fault, str(RECIPE)] if fault else [str(RECIPE)]
     cmd = [sys.executable, *launch, "--out", str(out), "--checkpoint-every", "0", *args]
-    # this checkout's package, not whichever one the interpreter has installed (another worktree's)
-    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path, **(env or {})})
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=_env(env))
     if check and proc.returncode:
         raise AssertionError(f"{cmd} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc
+
+
+def start(out, *args, stderr: Path) -> subprocess.Popen:
+    """The recipe in a process of its own, left running; its stderr (the progress bar too) into the file ``stderr``."""
+    cmd = [sys.executable, str(RECIPE), "--out", str(out), *args]
+    with open(stderr, "w") as err:
+        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True, env=_env())
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300.0) -> None:
+    """Until ``path`` exists (the running recipe got that far)."""
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"the recipe ended ({proc.returncode}) before {path}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no {path} after {timeout} s")
+        time.sleep(0.1)
+
+
+def main(out, *args) -> int:
+    """The recipe in this process (quicker than a new interpreter)."""
+    return recipe.main(["--out", str(out), "--checkpoint-every", "0", *args])
+
+
+def last_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err[-3000:]
+    return err.strip().splitlines()[-1]
 
 
 def snapshot(folder: Path) -> dict:
@@ -183,6 +224,8 @@ def test_an_unreadable_checkpoint_is_refused_naming_the_file(tmp_path, content):
     (["--seeds", "3-1"], "--seeds 3-1"),
     (["--seeds", "0,0"], "twice"),
     (["--max-trials", "0"], "--max-trials"),
+    (["--max-trials", "1"], "--max-trials 1: less than one update, which runs trials_per_update=8"),
+    (["--max-trials", "3", "--set", "trials_per_update=4"], "at least 4"),
 ])
 def test_bad_input_is_an_argparse_error_before_any_folder_is_made(tmp_path, capsys, argv, flag):
     out = tmp_path / "never"
@@ -204,3 +247,161 @@ def test_recipe_parsers():
     assert cli._label([5, 1, 1]) == "5-1-1"
     _, run_ = recipe.build(["--seeds", "0-1", "--sweep", "phi=20,50", "--out", "x"])
     assert run_.names == ["seed0_phi20.0", "seed1_phi20.0", "seed0_phi50.0", "seed1_phi50.0"]
+
+
+# ---------------------------------------------------------------------------------------------- issue 24's defects
+def steps_of(folder: Path, name: str = "seed0") -> list[str]:
+    return [line.split(",")[0] for line in (folder / "logs" / name / "scalars" / "return.csv").read_text().split()]
+
+
+def test_a_copied_run_folder_resumes_into_itself_and_leaves_the_original_alone(tmp_path):
+    """1. The checkpoint held the logs' absolute path: a copy resumed with more trials appended to the original's logs."""
+    args = ["--seeds", "0-1", *QUICK]
+    original, copy = tmp_path / "original", tmp_path / "copy"
+    assert main(original, *args, "--max-trials", "4") == 0
+    shutil.copytree(original, copy)
+    before = snapshot(original)
+    assert main(copy, *args, "--max-trials", "8") == 0
+    assert snapshot(original) == before
+    assert steps_of(copy) == ["2", "4", "6", "8"]
+    assert json.loads((copy / "seed0" / "metrics.json").read_text())["trials_total"] == 8
+    assert main(original, *args, "--max-trials", "8") == 0  # and the original resumes into itself: the same run
+    assert logs(original) == logs(copy)
+
+
+def test_a_resume_with_another_logger_is_refused_and_no_log_row_is_lost(tmp_path, capsys):
+    """2. Another --logger was accepted on a resume, and switching back to csv rewrote the CSV logs empty."""
+    pytest.importorskip("tensorboard")
+    out, args = tmp_path / "run", ["--seeds", "0-1", *QUICK]
+    assert main(out, *args, "--max-trials", "4") == 0
+    before = snapshot(out)
+    capsys.readouterr()
+    assert main(out, *args, "--max-trials", "8", "--logger", "tensorboard") == 2
+    line = last_line(capsys)
+    assert "logger: checkpoint 'csv', command 'tensorboard'" in line and "--out" in line
+    assert snapshot(out) == before
+    assert main(out, *args, "--max-trials", "8") == 0  # the csv run goes on, every row in its logs
+    for name in ("seed0", "seed1"):
+        for path in (out / "logs" / name / "scalars").glob("*.csv"):
+            assert [row.split(",")[0] for row in path.read_text().split()] == ["2", "4", "6", "8"], path
+
+
+def test_a_second_process_on_one_out_is_refused_naming_the_first_ones_pid(tmp_path, capsys):
+    """3. Two processes on one --out both ran, every log row written twice. A SIGKILL leaves no stale lock."""
+    out, args = tmp_path / "run", ["--seeds", "0-1", *QUICK]
+    first = start(out, *args, "--max-trials", "100000", "--checkpoint-every", "0", stderr=tmp_path / "first.err")
+    try:
+        wait_for(out / "checkpoint.pt", first)
+        capsys.readouterr()
+        assert main(out, *args, "--max-trials", "4") == 2
+        line = last_line(capsys)
+        assert f"pid {first.pid}" in line and str(out / "run.lock") in line and "--out" in line
+        assert first.poll() is None  # the first one runs on
+    finally:
+        first.kill()
+        first.wait()
+    assert main(out, *args, "--max-trials", "4") == 0  # its lock went with it
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_the_run_with_a_checkpoint_a_line_saying_where_and_no_outputs(tmp_path, sig):
+    """4. Ctrl-C exited 0 and wrote every final output, as if the run had finished."""
+    out = tmp_path / "run"
+    log = tmp_path / "stderr.txt"
+    proc = start(out, "--seeds", "0-1", *QUICK, "--max-trials", "100000", "--checkpoint-every", "600", stderr=log)
+    try:
+        wait_for(out / "logs" / "seed0" / "scalars" / "return.csv", proc)  # an update done, no checkpoint due yet
+        proc.send_signal(sig)
+        proc.wait(timeout=120)
+    finally:
+        proc.kill()
+    err = log.read_text()
+    assert proc.returncode == 128 + sig, err[-3000:]
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
+    match = re.search(rf"stopped by {signal.Signals(sig).name} at trial (\d+) of 100000 .* resume with (.*)$", line)
+    assert match, line
+    trial = int(match.group(1))
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["learners"]["trial"] == trial  # saved at the stop
+    written = {p.name for p in out.rglob("*")}
+    assert not written & {"summary.md", "metrics.json", "policy.pt", "final_policy.pt"}, written
+    command = shlex.split(match.group(2))  # the command printed resumes the run (here to the trial it reached)
+    assert command[0] == "python" and Path(command[1]).resolve() == RECIPE
+    argv = command[2:]
+    argv[argv.index("--max-trials") + 1] = str(trial)
+    assert recipe.main(argv) == 0
+    assert json.loads((out / "seed0" / "metrics.json").read_text())["trials_total"] == trial
+
+
+def test_an_out_that_is_a_file_is_an_argparse_error_before_anything_is_built(tmp_path, capsys, monkeypatch):
+    """5. --out naming an existing file: a FileExistsError traceback, after the learners were built."""
+    from ctrnn_torchrl.learners import run as run_module
+
+    monkeypatch.setattr(run_module, "BatchedLearners", lambda *a, **k: pytest.fail("learners built"))
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for out in (notes, notes / "run"):
+        with pytest.raises(SystemExit) as exit_info:
+            recipe.main(["--out", str(out), *QUICK])
+        assert exit_info.value.code == 2
+        line = last_line(capsys)
+        assert f"--out {out}" in line and f"{notes} exists and is not a folder" in line
+    assert notes.read_text() == "mine" and sorted(tmp_path.iterdir()) == [notes]
+
+
+def test_an_out_on_a_read_only_file_system_is_an_argparse_error(tmp_path, capsys, monkeypatch):
+    """5. --out on a read-only file system: an OSError [Errno 30] traceback.
+
+    There is no read-only mount to test on: os.statvfs reports one under ``ro`` and os.mkdir there
+    fails with EROFS, as they do on a real one.
+    """
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real_statvfs, real_mkdir = os.statvfs, os.mkdir
+
+    def under(path) -> bool:
+        path = Path(path).absolute()
+        return path == ro or ro in path.parents
+
+    def statvfs(path):
+        st = real_statvfs(path)
+        flag = st.f_flag | os.ST_RDONLY if under(path) else st.f_flag
+        return os.statvfs_result((st.f_bsize, st.f_frsize, st.f_blocks, st.f_bfree, st.f_bavail, st.f_files,
+                                  st.f_ffree, st.f_favail, flag, st.f_namemax))
+
+    def mkdir(path, *args, **kwargs):
+        if under(path):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "statvfs", statvfs)
+    monkeypatch.setattr(os, "mkdir", mkdir)
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.main(["--out", str(ro / "run"), *QUICK, "--max-trials", "2"])
+    assert exit_info.value.code == 2
+    line = last_line(capsys)
+    assert f"--out {ro / 'run'}" in line and f"{ro} is on a read-only file system" in line
+    assert list(ro.iterdir()) == []
+
+
+def test_a_full_disk_at_a_checkpoint_is_one_line_exit_1_the_old_checkpoint_intact_and_no_tmp(tmp_path, capsys,
+                                                                                              monkeypatch):
+    """5. A full disk during a checkpoint: torch.save's RuntimeError traceback and a checkpoint.pt.tmp left."""
+    out, args = tmp_path / "run", ["--seeds", "0-1", *QUICK, "--max-trials", "8"]
+    faults.install("enospc-at-save:2", monkeypatch.setattr)  # the second checkpoint (trial 4) hits a full disk
+    assert main(out, *args) == 1
+    line = last_line(capsys)
+    assert f"{out / 'checkpoint.pt'}: cannot write the checkpoint (No space left on device" in line
+    assert "previous one is left as it was" in line and "same command" in line
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["learners"]["trial"] == 2
+    monkeypatch.undo()  # space again: the same command resumes from it
+    assert main(out, *args) == 0
+    assert steps_of(out) == ["2", "4", "6", "8"]
+
+
+def test_max_trials_not_a_whole_number_of_updates_says_how_many_run(tmp_path, capsys):
+    """6. --max-trials 1 silently ran a whole update of 8 trials (below one update: the bad-input test above)."""
+    recipe.build(["--out", str(tmp_path / "never"), "--max-trials", "12"])  # the default preset: 8 trials an update
+    assert "--max-trials 12 is not a whole number of updates of 8 trials: each learner runs 16" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()

@@ -161,3 +161,27 @@ def test_without_ray_the_recipe_says_how_to_install_it_before_any_folder_is_made
     assert exit_info.value.code == 2
     assert 'pip install -e ".[ray]"' in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_resuming_a_sweep_with_another_logger_is_refused_before_anything_changes(whole, capsys):
+    pytest.importorskip("tensorboard")
+    before = snapshot(whole)
+    assert sweep_recipe.main([*TINY, "--logger", "tensorboard", "--out", str(whole)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "logger: checkpoint 'csv', command 'tensorboard'" in err
+    assert snapshot(whole) == before
+
+
+def test_a_second_driver_on_one_out_is_refused_before_ray_is_asked(tmp_path, capsys):
+    """3. One driver per sweep folder (each trial's own folder has its SwingUpRun's lock)."""
+    fcntl = pytest.importorskip("fcntl")
+    out = tmp_path / "sweep"
+    out.mkdir()
+    with open(out / "sweep.lock", "w") as held:  # a driver runs there: it holds the lock, its pid in the file
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 4242 on elsewhere\n")
+        held.flush()
+        assert sweep_recipe.main([*TINY, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "pid 4242 on elsewhere" in err and str(out / "sweep.lock") in err
+    assert [p.name for p in out.iterdir()] == ["sweep.lock"]
