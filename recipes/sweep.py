@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -30,7 +32,7 @@ from ctrnn_torchrl.learners.cli import (
     add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners,
 )
 from ctrnn_torchrl.learners.run import FolderInUse, check_logger
-from ctrnn_torchrl.learners.sweep import RaySweep, SweepError
+from ctrnn_torchrl.learners.sweep import RaySweep, SweepError, SweepInterrupted
 
 
 def build(argv: list[str] | None = None):
@@ -77,7 +79,15 @@ def build(argv: list[str] | None = None):
     return args, sweep
 
 
+def resume_command(argv: list[str]) -> str:
+    """The command that resumes this sweep: this recipe with the same arguments."""
+    here = Path(__file__).resolve()
+    shown = os.path.relpath(here) if not os.path.relpath(here).startswith("..") else str(here)
+    return shlex.join(["python", shown, *argv])
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args, sweep = build(argv)
     try:
         resumed = sweep.check_resumable()
@@ -88,12 +98,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"resuming the sweep in {args.out}", file=sys.stderr)
     try:
         text = sweep.fit(address=args.address, num_cpus=args.num_cpus)
+    except KeyboardInterrupt:  # before Tune took the signal over, or a second Ctrl-C
+        print(f"sweep.py: interrupted at once (each trial keeps its last checkpoint; no summary written): resume "
+              f"with {resume_command(argv)}", file=sys.stderr)
+        return 130
     except ConnectionError as err:
         print(f"sweep.py: error: cannot join the Ray cluster at {args.address}: {err}", file=sys.stderr)
         return 1
     except FolderInUse as err:
         print(f"sweep.py: error: {err}", file=sys.stderr)
         return 2
+    except SweepInterrupted as err:
+        print(f"sweep.py: {err}: resume with {resume_command(argv)}", file=sys.stderr)
+        return 128 + err.signum
     except SweepError as err:
         print(f"sweep.py: error: {err}", file=sys.stderr)
         return 1

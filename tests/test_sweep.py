@@ -2,9 +2,11 @@
 import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -185,3 +187,35 @@ def test_a_second_driver_on_one_out_is_refused_before_ray_is_asked(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "pid 4242 on elsewhere" in err and str(out / "sweep.lock") in err
     assert [p.name for p in out.iterdir()] == ["sweep.lock"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_a_sweep_with_a_line_saying_where_and_no_summary(ray_address, tmp_path, sig):
+    out, log = tmp_path / "stopped", tmp_path / "stderr.txt"
+    argv = list(TINY)
+    argv[argv.index("--max-trials") + 1] = "100000"
+    cmd = [sys.executable, str(SWEEP), *argv, "--no-figures", "--out", str(out), "--address", ray_address]
+    with open(log, "w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not all((out / "tune" / label / "checkpoint.pt").exists() for label in SETTINGS):
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        proc.send_signal(sig)
+        proc.wait(timeout=300)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    err = log.read_text()
+    assert proc.returncode == 128 + sig, err[-3000:]
+    line = err.strip().splitlines()[-1]
+    assert re.search(rf"stopped by {signal.Signals(sig).name}: 0 of 2 settings finished \(phi20\.0 at trial \d+, "
+                     rf"phi50\.0 at trial \d+, of 100000 per learner; .*no summary written: resume with python ", line), line
+    assert not (out / "summary.md").exists()
+    if sig == signal.SIGTERM:  # (the resume itself: the test of a killed sweep)
+        argv[argv.index("--max-trials") + 1] = "4"  # to a budget its trials have reached: done at once
+        assert sweep_recipe.main([*argv, "--no-figures", "--out", str(out)]) == 0
+        assert (out / "summary.md").exists()

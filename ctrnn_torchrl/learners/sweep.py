@@ -40,8 +40,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
 import statistics
 import tempfile
+import threading
 from pathlib import Path
 from typing import Sequence
 
@@ -53,7 +55,7 @@ from .config import LearnerConfig
 from .lock import FolderLock
 from .run import CheckpointError, RunMismatch, SwingUpRun, _differences, check_logger, run_spec
 
-__all__ = ["RaySweep", "SweepError", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT", "EXPERIMENT"]
+__all__ = ["RaySweep", "SweepError", "SweepInterrupted", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT", "EXPERIMENT"]
 
 #: The ``"format"`` entry of ``sweep.json``.
 SWEEP_FORMAT = "ctrnn_torchrl.sweep/1"
@@ -70,6 +72,14 @@ TRIAL_LOCK_WAIT = 120.0
 
 class SweepError(RuntimeError):
     """A sweep whose trials did not all finish (Tune's errors, named per trial)."""
+
+
+class SweepInterrupted(SweepError):
+    """A sweep stopped by SIGINT or SIGTERM (``signum``): each trial keeps its checkpoint, no summary is written."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum
 
 
 @dataclasses.dataclass(frozen=True)
@@ -321,7 +331,9 @@ class RaySweep:
         Joins the Ray cluster at ``address`` (``ray start --head`` prints it; ``"auto"``: the one on
         this machine), else starts a local Ray with ``num_cpus`` (default: this machine's cores) and
         stops it at the end. A Ray already initialised in this process is used as it is.
-        Raises :class:`SweepError` if a trial did not finish (run again to resume it), and
+        Raises :class:`SweepError` if a trial did not finish (run again to resume it),
+        :class:`SweepInterrupted` if SIGINT or SIGTERM stopped the sweep (Tune's graceful stop: each
+        trial keeps its checkpoint; a second signal ends the driver at once), and
         :class:`~ctrnn_torchrl.learners.lock.FolderInUse` if another driver runs in ``out``.
         """
         self._lock.acquire()
@@ -337,6 +349,16 @@ class RaySweep:
         from ray import tune
 
         os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+        received: list[int] = []
+
+        def on_sigterm(signum, frame):  # as Tune stops on SIGINT: its handler of SIGUSR1 is the same
+            if received:  # a second one: at once
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            received.append(signum)
+            os.kill(os.getpid(), signal.SIGUSR1)
+
         started = False
         if not ray.is_initialized():
             if address is None:
@@ -345,6 +367,9 @@ class RaySweep:
             else:
                 ray.init(address=address)
             started = True
+        previous = False
+        if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGUSR1"):
+            previous = signal.signal(signal.SIGTERM, on_sigterm)  # after ray.init, whose core sets its own
         try:
             restore = self._saved is not None and tune.Tuner.can_restore(self.experiment)
             budget_changed = self._saved is not None and self._saved["budget"] != self.budget
@@ -369,13 +394,31 @@ class RaySweep:
                 )
             results = tuner.fit()
         finally:
+            if previous is not False:  # None: a handler not set from Python (Ray's core): the default
+                signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
             if started:
                 ray.shutdown()
         errors = [f"{r.path}: {_last_line(r.error)}" for r in results if r.error is not None]
         if errors:
             raise SweepError(f"{len(errors)} of {len(self.trials)} trials failed (run the same command again to "
                              f"resume them): " + "; ".join(errors))
+        unfinished = [t.label for t in self.trials if not self._finished(t.label)]
+        if unfinished:  # no error, yet not done: Tune was stopped (SIGINT, or SIGTERM above)
+            reached = {r.config.get("setting"): (r.metrics or {}).get("trials") for r in results}
+            where = ", ".join(f"{label} at trial {reached.get(label, 0) or 0}" for label in unfinished)
+            signum = received[0] if received else signal.SIGINT
+            raise SweepInterrupted(
+                f"stopped by {signal.Signals(signum).name}: {len(self.trials) - len(unfinished)} of {len(self.trials)} "
+                f"settings finished ({where}, of {self.budget['max_trials']} per learner; each resumes from its last "
+                f"checkpoint); no summary written", signum)
         return self.summary()
+
+    def _finished(self, label: str) -> bool:
+        """Whether the trial of ``label`` finished with this sweep's budget (its records written for it)."""
+        path = self.trial_folder(label) / RECORDS
+        if not path.exists():
+            return False
+        return torch.load(path, map_location="cpu", weights_only=False).get("budget") == self.budget
 
     # ------------------------------------------------------------------ outputs
     def records(self) -> list[LearnerRecord]:
@@ -385,7 +428,11 @@ class RaySweep:
             path = self.trial_folder(t.label) / RECORDS
             if not path.exists():
                 raise SweepError(f"{path}: missing; the trial {t.label!r} has not finished (run the sweep again).")
-            records.extend(torch.load(path, map_location="cpu", weights_only=False)["records"])
+            saved = torch.load(path, map_location="cpu", weights_only=False)
+            if saved.get("budget") != self.budget:
+                raise SweepError(f"{path}: the trial {t.label!r} finished with the budget {saved.get('budget')}, not "
+                                 f"{self.budget} (run the sweep again to continue it).")
+            records.extend(saved["records"])
         return records
 
     def summary(self) -> str:
