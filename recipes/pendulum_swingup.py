@@ -40,7 +40,7 @@ from ctrnn_torchrl.learners import CheckpointError, RunMismatch, SwingUpRun
 from ctrnn_torchrl.learners.cli import (
     add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners,
 )
-from ctrnn_torchrl.learners.run import FolderInUse, check_logger
+from ctrnn_torchrl.learners.run import FolderInUse, RunInterrupted, check_logger
 
 PROG = "pendulum_swingup.py"
 
@@ -86,30 +86,30 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, RunMismatch) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    resume = f"resume with {resume_command(argv)}"
     try:
         run.open()
-    except FolderInUse as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"{PROG}: error: {_os_error(err)}", file=sys.stderr)
-        return 1
-    try:
         if resumed is not None:
             print(f"resuming {args.out} at trial {run.trial}", file=sys.stderr)
         run.run(args.max_trials, until_balanced=args.until_balanced, until_hold=args.until_hold)
         if run.stopped_by is not None:  # SIGINT / SIGTERM: a checkpoint, no outputs
             print(f"{PROG}: stopped by {signal.Signals(run.stopped_by).name} at trial {run.trial} of "
-                  f"{args.max_trials} per learner (checkpoint {run.checkpoint}; no outputs written): resume with "
-                  f"{resume_command(argv)}", file=sys.stderr)
+                  f"{args.max_trials} per learner (checkpoint {run.checkpoint}; no outputs written): {resume}",
+                  file=sys.stderr)
             return 128 + run.stopped_by
         print(run.finish())
         return 0
-    except KeyboardInterrupt:  # a second Ctrl-C: out at once, the update under way lost
+    except FolderInUse as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    except RunInterrupted as err:  # the run is whole in its checkpoint; summary.md (written last) is not there
+        print(f"{PROG}: {err} (the checkpoint holds all {run.trial} trials per learner; summary.md not written): "
+              f"run the same command again to write them", file=sys.stderr)
+        return 128 + err.signum
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the run began: out at once
         held = (f"the checkpoint holds trial {run.saved_trial} of {args.max_trials}" if run.saved_trial is not None
-                else "no checkpoint written yet")
-        print(f"{PROG}: interrupted at once ({held}; no outputs written): resume with {resume_command(argv)}",
-              file=sys.stderr)
+                else "no checkpoint written by this process")
+        print(f"{PROG}: interrupted at once ({held}; no outputs written): {resume}", file=sys.stderr)
         return 128 + signal.SIGINT
     except OSError as err:  # a full disk, a folder gone: the last checkpoint is intact
         print(f"{PROG}: error: {_os_error(err)}", file=sys.stderr)

@@ -405,3 +405,26 @@ def test_max_trials_not_a_whole_number_of_updates_says_how_many_run(tmp_path, ca
     recipe.build(["--out", str(tmp_path / "never"), "--max-trials", "12"])  # the default preset: 8 trials an update
     assert "--max-trials 12 is not a whole number of updates of 8 trials: each learner runs 16" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_a_signal_while_the_outputs_are_written_stops_before_summary_md(tmp_path, capsys, monkeypatch):
+    """4. The run is whole by then: the learners' outputs stop after the one under way, summary.md (last) is not written."""
+    from ctrnn_torchrl.learners import run as run_module
+
+    real = run_module.write_learner_outputs
+
+    def write_then_signal(record, *args, **kwargs):
+        out = real(record, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)  # to this process: the recipe's finish() takes it
+        return out
+
+    monkeypatch.setattr(run_module, "write_learner_outputs", write_then_signal)
+    out, args = tmp_path / "run", ["--seeds", "0-1", *QUICK, "--max-trials", "4"]
+    assert main(out, *args) == 128 + signal.SIGTERM
+    line = last_line(capsys)
+    assert "stopped by SIGTERM while writing the outputs" in line and "summary.md not written" in line
+    assert (out / "seed0" / "metrics.json").exists() and not (out / "seed1").exists()
+    assert not (out / "summary.md").exists()
+    monkeypatch.undo()
+    assert main(out, *args) == 0  # the same command writes them
+    assert (out / "summary.md").exists() and (out / "seed1" / "metrics.json").exists()

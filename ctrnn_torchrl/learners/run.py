@@ -41,7 +41,8 @@ from .batched import BatchedLearners
 from .config import LearnerConfig
 from .lock import FolderInUse, FolderLock
 
-__all__ = ["SwingUpRun", "RunMismatch", "CheckpointError", "CheckpointWriteError", "FolderInUse", "RUN_FORMAT",
+__all__ = ["SwingUpRun", "RunMismatch", "RunInterrupted", "CheckpointError", "CheckpointWriteError", "FolderInUse",
+           "RUN_FORMAT",
            "LOCK_FILE", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
 
 #: The ``"format"`` entry of a run checkpoint.
@@ -81,6 +82,14 @@ class RunMismatch(ValueError):
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read as a run of this package."""
+
+
+class RunInterrupted(Exception):
+    """SIGINT or SIGTERM (``signum``) stopped :meth:`SwingUpRun.finish` between two learners' outputs."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum
 
 
 class CheckpointWriteError(WriteError):
@@ -369,19 +378,8 @@ class SwingUpRun:
             from tqdm import tqdm
 
             bar = tqdm(initial=min(self.learners.trial, max_trials), total=max_trials, desc="trials per learner")
-        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
         self._stop = self.stopped_by = None
-
-        def stop(signum, frame):
-            if self._stop is not None:  # a second signal: out now, without this update
-                raise KeyboardInterrupt
-            self._stop = signum
-
-        for sig in previous:
-            try:
-                signal.signal(sig, stop)
-            except ValueError:  # not the main thread
-                pass
+        restore = self._catch_signals()
         saved, whole = False, True  # whole: the state is of whole updates, safe to save
         try:
             while self._stop is None and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
@@ -408,15 +406,40 @@ class SwingUpRun:
                                     s_per_update=f"{time.perf_counter() - t0:.3f}")
             self.stopped_by = self._stop
         finally:
-            for sig, handler in previous.items():
-                try:
-                    signal.signal(sig, handler)
-                except ValueError:
-                    pass
+            restore()
             if bar is not None:
                 bar.close()
             if whole and not saved:  # stopped before the last update's checkpoint, or nothing to do
                 self.save()
+
+    def _catch_signals(self) -> Callable[[], None]:
+        """SIGINT and SIGTERM set ``self._stop`` (a second one raises ``KeyboardInterrupt``); returns the undo.
+
+        Only from the main thread (elsewhere, e.g. in a Ray worker, nothing is installed).
+        """
+        def stop(signum, frame):
+            if self._stop is not None:  # a second signal: out now
+                raise KeyboardInterrupt
+            self._stop = signum
+
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                previous[sig] = signal.signal(sig, stop)
+            except ValueError:  # not the main thread
+                pass
+
+        def restore() -> None:
+            for sig, handler in previous.items():
+                signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: one set outside Python
+
+        return restore
+
+    def _check_stop(self) -> None:
+        if self._stop is not None:
+            self.stopped_by = self._stop
+            raise RunInterrupted(f"stopped by {signal.Signals(self._stop).name} while writing the outputs",
+                                 self._stop)
 
     # ------------------------------------------------------------------ saving
     def save(self) -> None:
@@ -440,7 +463,22 @@ class SwingUpRun:
         self.saved_trial = self.learners.trial
 
     def finish(self) -> str:
-        """The final noise-free runs (robust balance), then every output; returns ``summary.md``'s text."""
+        """The final noise-free runs (robust balance), then every output; returns ``summary.md``'s text.
+
+        ``summary.md`` is written last. SIGINT or SIGTERM meanwhile stop it after the learner under way
+        with :class:`RunInterrupted` (its outputs and those before it written, no ``summary.md``; the
+        checkpoint holds the whole run, so calling it again writes them all).
+        """
+        self._stop = None
+        restore = self._catch_signals()
+        try:
+            text = self._finish()
+        finally:
+            restore()
+        self.close()
+        return text
+
+    def _finish(self) -> str:
         learners = self.learners
         if self.robust_steps and (learners.native or learners._default_env):
             long = learners.evaluate(self.robust_steps)
@@ -448,6 +486,7 @@ class SwingUpRun:
             for k, rec in enumerate(self.records):
                 rec.record_robust(long[k], last=last)
         for k, rec in enumerate(self.records):
+            self._check_stop()
             target = self.out if len(self.records) == 1 else self.out / rec.name
             write_learner_outputs(rec, target, figures_too=self.write_figures)
             meta = {"name": rec.name, "seed": rec.seed, "config": dataclasses.asdict(rec.config)}
@@ -465,9 +504,8 @@ class SwingUpRun:
 
                 # the saved file, which carries the learner's name and its env (integrator, observation)
                 write_swingup_gif(load_policy(target / "policy.pt"), target / "swingup.gif", seconds=20.0)
-        text = write_summary(self.records, self.out / "summary.md", config=self.config)
-        self.close()
-        return text
+        self._check_stop()
+        return write_summary(self.records, self.out / "summary.md", config=self.config)
 
     def close(self) -> None:
         """Closes the loggers and releases the folder's lock (:meth:`finish` does; again a no-op)."""
