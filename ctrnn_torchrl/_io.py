@@ -1,4 +1,4 @@
-"""Files written atomically: a failure (a full disk, a kill) leaves the old file and no ``.tmp``, and says why in one line."""
+"""Files written atomically: a failure (a full disk, a kill) leaves the old file, no ``.tmp``, and one line saying why."""
 from __future__ import annotations
 
 import contextlib

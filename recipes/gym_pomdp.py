@@ -188,7 +188,10 @@ _signed_ints = functools.partial(parse_ints, negative=True)
 
 
 def parse_set(items: Sequence[str]) -> dict:
-    """``["epochs=10", "train_on=recent", "threshold_window=None"]`` -> LearnerConfig changes (``ValueError`` naming a bad item)."""
+    """``["epochs=10", "train_on=recent", "threshold_window=None"]`` -> LearnerConfig changes.
+
+    A bad item is a ``ValueError`` naming it.
+    """
     defaults = LearnerConfig()
     names = [f.name for f in dataclasses.fields(LearnerConfig)]
     changes = {}

@@ -17,19 +17,17 @@ what it would alone.
 A run killed at any moment resumes from its last checkpoint when started again
 with the same command and ``--out`` (only ``--max-trials`` and ``--until-*``
 may change); a folder moved or copied resumes into itself. One process at a
-time runs in a folder (``run.lock``): a second one is refused, naming the
-first one's pid. Ctrl-C (SIGINT) or SIGTERM stops the run after the update
-under way, with a checkpoint, a line saying where it stopped and how to resume,
-no outputs, and exit status 130 / 143. Per learner it writes ``metrics.json``, the paper's figures,
-``policy.pt`` (the best noise-free network; ``ctrnn_torchrl.load_policy``
-reads it), ``final_policy.pt``, ``swingup.gif`` and the logs; ``summary.md``
-over the learners.
+time runs in a folder (``run.lock``): a second one is refused, naming the first
+one's pid. Ctrl-C (SIGINT) or SIGTERM stops the run after the update under way,
+with a checkpoint, a line saying where it stopped and how to resume, no
+outputs, and exit status 130 / 143. Per learner it writes ``metrics.json``, the
+paper's figures, ``policy.pt`` (the best noise-free network;
+``ctrnn_torchrl.load_policy`` reads it), ``final_policy.pt``, ``swingup.gif``
+and the logs; ``summary.md`` over the learners.
 """
 from __future__ import annotations
 
 import argparse
-import os
-import shlex
 import signal
 import sys
 from pathlib import Path
@@ -38,7 +36,7 @@ import torch
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch, SwingUpRun
 from ctrnn_torchrl.learners.cli import (
-    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners,
+    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
 )
 from ctrnn_torchrl.learners.run import FolderInUse, RunInterrupted, check_logger
 
@@ -70,13 +68,6 @@ def build(argv: list[str] | None = None):
     return args, run
 
 
-def resume_command(argv: list[str]) -> str:
-    """The command that resumes this run: this recipe with the same arguments."""
-    here = Path(__file__).resolve()
-    shown = os.path.relpath(here) if not os.path.relpath(here).startswith("..") else str(here)
-    return shlex.join(["python", shown, *argv])
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args, run = build(argv)
@@ -86,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, RunMismatch) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
-    resume = f"resume with {resume_command(argv)}"
+    resume = f"resume with {resume_command(__file__, argv)}"
     try:
         run.open()
         if resumed is not None:
@@ -99,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             return 128 + run.stopped_by
         print(run.finish())
         return 0
-    except FolderInUse as err:
+    except (FolderInUse, CheckpointError, RunMismatch) as err:  # the latter two: a checkpoint changed meanwhile
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
     except RunInterrupted as err:  # the run is whole in its checkpoint; summary.md (written last) is not there

@@ -22,14 +22,12 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import os
-import shlex
 import sys
 from pathlib import Path
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch
 from ctrnn_torchrl.learners.cli import (
-    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners,
+    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
 )
 from ctrnn_torchrl.learners.run import FolderInUse, check_logger
 from ctrnn_torchrl.learners.sweep import RaySweep, SweepError, SweepInterrupted
@@ -79,13 +77,6 @@ def build(argv: list[str] | None = None):
     return args, sweep
 
 
-def resume_command(argv: list[str]) -> str:
-    """The command that resumes this sweep: this recipe with the same arguments."""
-    here = Path(__file__).resolve()
-    shown = os.path.relpath(here) if not os.path.relpath(here).startswith("..") else str(here)
-    return shlex.join(["python", shown, *argv])
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args, sweep = build(argv)
@@ -100,16 +91,16 @@ def main(argv: list[str] | None = None) -> int:
         text = sweep.fit(address=args.address, num_cpus=args.num_cpus)
     except KeyboardInterrupt:  # before Tune took the signal over, or a second Ctrl-C
         print(f"sweep.py: interrupted at once (each trial keeps its last checkpoint; no summary written): resume "
-              f"with {resume_command(argv)}", file=sys.stderr)
+              f"with {resume_command(__file__, argv)}", file=sys.stderr)
         return 130
     except ConnectionError as err:
         print(f"sweep.py: error: cannot join the Ray cluster at {args.address}: {err}", file=sys.stderr)
         return 1
-    except FolderInUse as err:
+    except (FolderInUse, CheckpointError, RunMismatch) as err:  # the latter two: the folder changed meanwhile
         print(f"sweep.py: error: {err}", file=sys.stderr)
         return 2
     except SweepInterrupted as err:
-        print(f"sweep.py: {err}: resume with {resume_command(argv)}", file=sys.stderr)
+        print(f"sweep.py: {err}: resume with {resume_command(__file__, argv)}", file=sys.stderr)
         return 128 + err.signum
     except SweepError as err:
         print(f"sweep.py: error: {err}", file=sys.stderr)

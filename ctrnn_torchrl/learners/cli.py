@@ -13,12 +13,13 @@ import ast
 import itertools
 import os
 import re
+import shlex
 import sys
 from pathlib import Path
 
 from .config import PER_LEARNER, PRESETS, LearnerConfig
 
-__all__ = ["add_arguments", "parse_learners", "parse_seeds", "check_out", "out_problem"]
+__all__ = ["add_arguments", "parse_learners", "parse_seeds", "check_out", "out_problem", "resume_command"]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -171,6 +172,13 @@ def check_out(parser: argparse.ArgumentParser, path: str | os.PathLike, flag: st
     problem = out_problem(path)
     if problem is not None:
         parser.error(f"{flag} {path}: cannot write the run there: {problem}")
+
+
+def resume_command(script: str | os.PathLike, argv: list[str]) -> str:
+    """The command that runs ``script`` again with ``argv`` (relative to here if below here), for a shell."""
+    here = Path(script).resolve()
+    shown = os.path.relpath(here)
+    return shlex.join(["python", shown if not shown.startswith("..") else str(here), *argv])
 
 
 def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):

@@ -42,8 +42,7 @@ from .config import LearnerConfig
 from .lock import FolderInUse, FolderLock
 
 __all__ = ["SwingUpRun", "RunMismatch", "RunInterrupted", "CheckpointError", "CheckpointWriteError", "FolderInUse",
-           "RUN_FORMAT",
-           "LOCK_FILE", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
+           "RUN_FORMAT", "LOCK_FILE", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
 
 #: The ``"format"`` entry of a run checkpoint.
 RUN_FORMAT = "ctrnn_torchrl.run/2"
@@ -231,7 +230,7 @@ class SwingUpRun:
         #: The trials per learner in the checkpoint this process last wrote or resumed from.
         self.saved_trial: int | None = None
         self._state = _UNREAD
-        self._stamp = None
+        self._checked = None  # the checkpoint's _stamp when check_resumable read it
         self._lock = FolderLock(self.out, LOCK_FILE)
 
     @property
@@ -245,8 +244,8 @@ class SwingUpRun:
         Raises :class:`CheckpointError` or :class:`RunMismatch` without changing anything in the folder.
         The logger is part of a run's identity: a resume with another one is refused.
         """
-        self._stamp = _stamp(self.checkpoint)
-        if self._stamp is None:
+        self._checked = _stamp(self.checkpoint)
+        if self._checked is None:
             self._state = None
             return None
         state = read_checkpoint(self.checkpoint)
@@ -277,7 +276,7 @@ class SwingUpRun:
             raise
 
     def _open(self) -> None:
-        fresh = self._state is not _UNREAD and _stamp(self.checkpoint) == self._stamp  # unchanged since checked
+        fresh = self._state is not _UNREAD and _stamp(self.checkpoint) == self._checked  # unchanged since checked
         state = self._state if fresh else self.check_resumable()
         self._state = _UNREAD  # the learners hold it from here
         self.learners = BatchedLearners(self.seeds, self.config, self.overrides, native=self.native,

@@ -55,7 +55,8 @@ from .config import LearnerConfig
 from .lock import FolderLock
 from .run import CheckpointError, RunMismatch, SwingUpRun, _differences, check_logger, run_spec
 
-__all__ = ["RaySweep", "SweepError", "SweepInterrupted", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT", "EXPERIMENT"]
+__all__ = ["RaySweep", "SweepError", "SweepInterrupted", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT",
+           "EXPERIMENT"]
 
 #: The ``"format"`` entry of ``sweep.json``.
 SWEEP_FORMAT = "ctrnn_torchrl.sweep/1"
