@@ -14,7 +14,8 @@ holds every learner, with a row per setting.
 
 A sweep stopped at any moment resumes when run again with the same command and
 ``--out`` (Tune restores the experiment, each trial resumes from its own
-checkpoint; only ``--max-trials`` and ``--until-*`` may change). On a cluster
+checkpoint; only ``--max-trials`` and ``--until-*`` may change; one driver at
+a time per ``--out``, ``sweep.lock``). On a cluster
 (``docs/sweeps.md``) ``--out`` must be a folder every machine sees at the same path.
 """
 from __future__ import annotations
@@ -25,9 +26,11 @@ import sys
 from pathlib import Path
 
 from ctrnn_torchrl.learners import CheckpointError, RunMismatch
-from ctrnn_torchrl.learners.cli import add_arguments, add_output_arguments, check_output_arguments, parse_learners
-from ctrnn_torchrl.learners.run import check_logger
-from ctrnn_torchrl.learners.sweep import RaySweep, SweepError
+from ctrnn_torchrl.learners.cli import (
+    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
+)
+from ctrnn_torchrl.learners.run import FolderInUse, check_logger
+from ctrnn_torchrl.learners.sweep import RaySweep, SweepError, SweepInterrupted
 
 
 def build(argv: list[str] | None = None):
@@ -65,6 +68,7 @@ def build(argv: list[str] | None = None):
         parser.error(f"--logger {args.logger}: {err}")
     if importlib.util.find_spec("ray") is None:
         parser.error('Ray Tune is not installed: pip install -e ".[ray]" (or pip install "ray[tune]")')
+    check_out(parser, args.out)
     sweep = RaySweep(
         args.out, config, seeds, overrides, names, max_trials=args.max_trials, until_balanced=args.until_balanced,
         until_hold=args.until_hold, logger=args.logger, checkpoint_every=args.checkpoint_every,
@@ -74,6 +78,7 @@ def build(argv: list[str] | None = None):
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args, sweep = build(argv)
     try:
         resumed = sweep.check_resumable()
@@ -84,9 +89,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"resuming the sweep in {args.out}", file=sys.stderr)
     try:
         text = sweep.fit(address=args.address, num_cpus=args.num_cpus)
+    except KeyboardInterrupt:  # before Tune took the signal over, or a second Ctrl-C
+        print(f"sweep.py: interrupted at once (each trial keeps its last checkpoint; no summary written): resume "
+              f"with {resume_command(__file__, argv)}", file=sys.stderr)
+        return 130
     except ConnectionError as err:
         print(f"sweep.py: error: cannot join the Ray cluster at {args.address}: {err}", file=sys.stderr)
         return 1
+    except (FolderInUse, CheckpointError, RunMismatch) as err:  # the latter two: the folder changed meanwhile
+        print(f"sweep.py: error: {err}", file=sys.stderr)
+        return 2
+    except SweepInterrupted as err:
+        print(f"sweep.py: {err}: resume with {resume_command(__file__, argv)}", file=sys.stderr)
+        return 128 + err.signum
     except SweepError as err:
         print(f"sweep.py: error: {err}", file=sys.stderr)
         return 1

@@ -2,9 +2,11 @@
 import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -98,10 +100,10 @@ def test_a_sweep_has_a_row_per_setting_and_each_learner_as_the_recipe_alone(whol
 
 def test_a_sweep_killed_mid_way_resumes_to_the_same_learners_each_trial_once(ray_address, alone, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, str(SWEEP), *TINY, "--no-figures", "--out", str(out), "--address", ray_address]
-    env = {**os.environ, "CTRNN_TORCHRL_CRASH": "results:3"}  # the driver SIGKILLed at Tune's third result
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    # the driver SIGKILLed at Tune's third result (patched in from outside by tests/faults.py)
+    cmd = [sys.executable, str(ROOT / "tests" / "faults.py"), "kill-at-result:3", str(SWEEP), *TINY, "--no-figures",
+           "--out", str(out), "--address", ray_address]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         _, err = proc.communicate(timeout=300)
     finally:
@@ -161,3 +163,59 @@ def test_without_ray_the_recipe_says_how_to_install_it_before_any_folder_is_made
     assert exit_info.value.code == 2
     assert 'pip install -e ".[ray]"' in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_resuming_a_sweep_with_another_logger_is_refused_before_anything_changes(whole, capsys):
+    pytest.importorskip("tensorboard")
+    before = snapshot(whole)
+    assert sweep_recipe.main([*TINY, "--logger", "tensorboard", "--out", str(whole)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "logger: checkpoint 'csv', command 'tensorboard'" in err
+    assert snapshot(whole) == before
+
+
+def test_a_second_driver_on_one_out_is_refused_before_ray_is_asked(tmp_path, capsys):
+    """3. One driver per sweep folder (each trial's own folder has its SwingUpRun's lock)."""
+    fcntl = pytest.importorskip("fcntl")
+    out = tmp_path / "sweep"
+    out.mkdir()
+    with open(out / "sweep.lock", "w") as held:  # a driver runs there: it holds the lock, its pid in the file
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 4242 on elsewhere\n")
+        held.flush()
+        assert sweep_recipe.main([*TINY, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "pid 4242 on elsewhere" in err and str(out / "sweep.lock") in err
+    assert [p.name for p in out.iterdir()] == ["sweep.lock"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_a_sweep_with_a_line_saying_where_and_no_summary(ray_address, tmp_path, sig):
+    out, log = tmp_path / "stopped", tmp_path / "stderr.txt"
+    argv = list(TINY)
+    argv[argv.index("--max-trials") + 1] = "100000"
+    cmd = [sys.executable, str(SWEEP), *argv, "--no-figures", "--out", str(out), "--address", ray_address]
+    with open(log, "w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not all((out / "tune" / label / "checkpoint.pt").exists() for label in SETTINGS):
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        proc.send_signal(sig)
+        proc.wait(timeout=300)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    err = log.read_text()
+    assert proc.returncode == 128 + sig, err[-3000:]
+    line = err.strip().splitlines()[-1]
+    assert re.search(rf"stopped by {signal.Signals(sig).name}: 0 of 2 settings finished \(phi20\.0 at trial \d+, "
+                     rf"phi50\.0 at trial \d+, of 100000 per learner; .*no summary written: resume with python ", line), line
+    assert not (out / "summary.md").exists()
+    if sig == signal.SIGTERM:  # (the resume itself: the test of a killed sweep)
+        argv[argv.index("--max-trials") + 1] = "4"  # to a budget its trials have reached: done at once
+        assert sweep_recipe.main([*argv, "--no-figures", "--out", str(out)]) == 0
+        assert (out / "summary.md").exists()

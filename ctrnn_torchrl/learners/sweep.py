@@ -11,10 +11,11 @@ the trials on a local Ray or on a cluster (``address``) and writes one
 ``summary.md`` over all the learners, with a row per setting. Layout::
 
     <out>/sweep.json                    what the sweep trains (checked on a resume)
+    <out>/sweep.lock                    held by the sweep's driver while it runs (one driver per folder)
     <out>/summary.md                    every learner, a row per setting
     <out>/tune/                         the Tune experiment (Tuner.restore resumes it)
     <out>/tune/<setting>/               one Tune trial: Tune's result.json, progress.csv, and
-                                        the SwingUpRun: checkpoint.pt, logs/, seed<N>_<setting>/...
+                                        the SwingUpRun: checkpoint.pt, run.lock, logs/, seed<N>_<setting>/...
 
 Resuming: a sweep stopped at any moment (Ctrl-C, a killed driver, a lost node)
 continues when run again with the same ``out``: Tune restores the experiment
@@ -39,18 +40,23 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
 import statistics
 import tempfile
+import threading
 from pathlib import Path
 from typing import Sequence
 
 import torch
 
+from .._io import save_atomically
 from ..analysis.report import LearnerRecord, write_summary
 from .config import LearnerConfig
-from .run import CheckpointError, RunMismatch, SwingUpRun, _crash_point, _differences, check_logger, run_spec
+from .lock import FolderLock
+from .run import CheckpointError, RunMismatch, SwingUpRun, _differences, check_logger, run_spec
 
-__all__ = ["RaySweep", "SweepError", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT", "EXPERIMENT"]
+__all__ = ["RaySweep", "SweepError", "SweepInterrupted", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT",
+           "EXPERIMENT"]
 
 #: The ``"format"`` entry of ``sweep.json``.
 SWEEP_FORMAT = "ctrnn_torchrl.sweep/1"
@@ -58,10 +64,23 @@ SWEEP_FORMAT = "ctrnn_torchrl.sweep/1"
 EXPERIMENT = "tune"
 #: The records of a finished trial (after its final noise-free runs), in the trial's folder.
 RECORDS = "records.pt"
+#: The lock file the sweep's driver holds in the sweep's folder.
+LOCK_FILE = "sweep.lock"
+#: Seconds a trial waits for its folder's lock: a trial restarted (a lost worker, a resumed sweep)
+#: while the process that ran it before still winds down waits for that one to end.
+TRIAL_LOCK_WAIT = 120.0
 
 
 class SweepError(RuntimeError):
     """A sweep whose trials did not all finish (Tune's errors, named per trial)."""
+
+
+class SweepInterrupted(SweepError):
+    """A sweep stopped by SIGINT or SIGTERM (``signum``): each trial keeps its checkpoint, no summary is written."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +173,7 @@ def train_setting(config: dict, options: dict) -> None:
     run = SwingUpRun(folder, trial.seeds, options["config"], trial.overrides, trial.names, progress=False,
                      **options["run"])
     run.check_resumable()
-    run.open()
+    run.open(wait=float(options.get("lock_wait", TRIAL_LOCK_WAIT)))  # held to the end of the trial
 
     def report(result: dict) -> None:
         metrics = progress_metrics(run, result)
@@ -165,28 +184,14 @@ def train_setting(config: dict, options: dict) -> None:
             (Path(tmp) / "progress.json").write_text(json.dumps({"trials": run.trial, "state": "../checkpoint.pt"}))
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(tmp))
 
-    run.run(int(budget["max_trials"]), until_balanced=bool(budget["until_balanced"]),
-            until_hold=bool(budget["until_hold"]), on_update=report)
-    run.finish()
-    tmp = folder / (RECORDS + ".tmp")
-    torch.save({"format": SWEEP_FORMAT, "budget": dict(budget), "trials": run.trial, "records": run.records}, tmp)
-    os.replace(tmp, folder / RECORDS)
-
-
-def _crash_callbacks() -> list:
-    """Fault injection for the tests: ``CTRNN_TORCHRL_CRASH=results:<n>`` SIGKILLs the driver at Tune's n-th result."""
-    if not os.environ.get("CTRNN_TORCHRL_CRASH", "").startswith("results:"):
-        return []
-    from ray import tune
-
-    class CrashAtResult(tune.Callback):
-        results = 0
-
-        def on_trial_result(self, iteration, trials, trial, result, **info) -> None:
-            self.results += 1
-            _crash_point("results", self.results)
-
-    return [CrashAtResult()]
+    try:
+        run.run(int(budget["max_trials"]), until_balanced=bool(budget["until_balanced"]),
+                until_hold=bool(budget["until_hold"]), on_update=report)
+        run.finish()
+        save_atomically({"format": SWEEP_FORMAT, "budget": dict(budget), "trials": run.trial, "records": run.records},
+                        folder / RECORDS, what="trial's records")
+    finally:
+        run.close()
 
 
 def _last_line(err: BaseException) -> str:
@@ -259,6 +264,7 @@ class RaySweep:
                             "write_figures": write_figures, "gifs": gifs}
         self.threads, self.max_failures, self.verbose = threads, max_failures, verbose
         self._saved: dict | None = None
+        self._lock = FolderLock(self.out, LOCK_FILE)
 
     @property
     def experiment(self) -> Path:
@@ -295,6 +301,8 @@ class RaySweep:
             raise CheckpointError(f"{self.sweep_file}: not a sweep of this version (expected format "
                                   f"{SWEEP_FORMAT!r}); {advice}.")
         diff = _differences(saved["spec"], self.spec)
+        if "logger" in saved and saved["logger"] != self.run_options["logger"]:
+            diff.append(f"logger: checkpoint {saved['logger']!r}, command {self.run_options['logger']!r}")
         if diff:
             raise RunMismatch(
                 f"{self.out} holds a sweep with other settings ({'; '.join(diff)}); only --max-trials and the "
@@ -302,7 +310,7 @@ class RaySweep:
             )
         for t in self.trials:  # each trial's checkpoint, as its SwingUpRun will check it
             SwingUpRun(self.trial_folder(t.label), t.seeds, self.config, t.overrides, t.names,
-                       progress=False).check_resumable()
+                       logger=self.run_options["logger"], progress=False).check_resumable()
         self._saved = saved
         return True
 
@@ -314,7 +322,8 @@ class RaySweep:
     def _write_sweep_file(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         tmp = self.sweep_file.with_name(self.sweep_file.name + ".tmp")
-        tmp.write_text(json.dumps({"format": SWEEP_FORMAT, "spec": self.spec, "budget": self.budget}, indent=1))
+        tmp.write_text(json.dumps({"format": SWEEP_FORMAT, "spec": self.spec, "budget": self.budget,
+                                   "logger": self.run_options["logger"]}, indent=1))
         os.replace(tmp, self.sweep_file)
 
     def fit(self, *, address: str | None = None, num_cpus: int | None = None) -> str:
@@ -323,14 +332,34 @@ class RaySweep:
         Joins the Ray cluster at ``address`` (``ray start --head`` prints it; ``"auto"``: the one on
         this machine), else starts a local Ray with ``num_cpus`` (default: this machine's cores) and
         stops it at the end. A Ray already initialised in this process is used as it is.
-        Raises :class:`SweepError` if a trial did not finish (run again to resume it).
+        Raises :class:`SweepError` if a trial did not finish (run again to resume it),
+        :class:`SweepInterrupted` if SIGINT or SIGTERM stopped the sweep (Tune's graceful stop: each
+        trial keeps its checkpoint; a second signal ends the driver at once), and
+        :class:`~ctrnn_torchrl.learners.lock.FolderInUse` if another driver runs in ``out``.
         """
+        self._lock.acquire()
+        try:
+            return self._fit(address=address, num_cpus=num_cpus)
+        finally:
+            self._lock.release()
+
+    def _fit(self, *, address: str | None, num_cpus: int | None) -> str:
         if self._saved is None and self.sweep_file.exists():
             self.check_resumable()
         import ray
         from ray import tune
 
         os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+        received: list[int] = []
+
+        def on_sigterm(signum, frame):  # as Tune stops on SIGINT: its handler of SIGUSR1 is the same
+            if received:  # a second one: at once
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            received.append(signum)
+            os.kill(os.getpid(), signal.SIGUSR1)
+
         started = False
         if not ray.is_initialized():
             if address is None:
@@ -339,6 +368,9 @@ class RaySweep:
             else:
                 ray.init(address=address)
             started = True
+        previous = False
+        if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGUSR1"):
+            previous = signal.signal(signal.SIGTERM, on_sigterm)  # after ray.init, whose core sets its own
         try:
             restore = self._saved is not None and tune.Tuner.can_restore(self.experiment)
             budget_changed = self._saved is not None and self._saved["budget"] != self.budget
@@ -356,20 +388,38 @@ class RaySweep:
                     param_space={"setting": tune.grid_search([t.label for t in self.trials])},
                     tune_config=tune.TuneConfig(trial_dirname_creator=_trial_label, trial_name_creator=_trial_label),
                     run_config=tune.RunConfig(
-                        name=EXPERIMENT, storage_path=str(self.out), verbose=self.verbose, callbacks=_crash_callbacks(),
+                        name=EXPERIMENT, storage_path=str(self.out), verbose=self.verbose,
                         failure_config=tune.FailureConfig(max_failures=self.max_failures),
                         checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
                     ),
                 )
             results = tuner.fit()
         finally:
+            if previous is not False:  # None: a handler not set from Python (Ray's core): the default
+                signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
             if started:
                 ray.shutdown()
         errors = [f"{r.path}: {_last_line(r.error)}" for r in results if r.error is not None]
         if errors:
             raise SweepError(f"{len(errors)} of {len(self.trials)} trials failed (run the same command again to "
                              f"resume them): " + "; ".join(errors))
+        unfinished = [t.label for t in self.trials if not self._finished(t.label)]
+        if unfinished:  # no error, yet not done: Tune was stopped (SIGINT, or SIGTERM above)
+            reached = {r.config.get("setting"): (r.metrics or {}).get("trials") for r in results}
+            where = ", ".join(f"{label} at trial {reached.get(label, 0) or 0}" for label in unfinished)
+            signum = received[0] if received else signal.SIGINT
+            raise SweepInterrupted(
+                f"stopped by {signal.Signals(signum).name}: {len(self.trials) - len(unfinished)} of {len(self.trials)} "
+                f"settings finished ({where}, of {self.budget['max_trials']} per learner; each resumes from its last "
+                f"checkpoint); no summary written", signum)
         return self.summary()
+
+    def _finished(self, label: str) -> bool:
+        """Whether the trial of ``label`` finished with this sweep's budget (its records written for it)."""
+        path = self.trial_folder(label) / RECORDS
+        if not path.exists():
+            return False
+        return torch.load(path, map_location="cpu", weights_only=False).get("budget") == self.budget
 
     # ------------------------------------------------------------------ outputs
     def records(self) -> list[LearnerRecord]:
@@ -379,7 +429,11 @@ class RaySweep:
             path = self.trial_folder(t.label) / RECORDS
             if not path.exists():
                 raise SweepError(f"{path}: missing; the trial {t.label!r} has not finished (run the sweep again).")
-            records.extend(torch.load(path, map_location="cpu", weights_only=False)["records"])
+            saved = torch.load(path, map_location="cpu", weights_only=False)
+            if saved.get("budget") != self.budget:
+                raise SweepError(f"{path}: the trial {t.label!r} finished with the budget {saved.get('budget')}, not "
+                                 f"{self.budget} (run the sweep again to continue it).")
+            records.extend(saved["records"])
         return records
 
     def summary(self) -> str:
