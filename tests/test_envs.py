@@ -367,13 +367,3 @@ def test_discounted_return_scaling_follows_the_running_return_by_hand():
     before = frozen.var.clone()
     frozen._step(TensorDict({}, [2]), TensorDict({"reward": torch.ones(2, 1), "done": torch.zeros(2, 1, dtype=torch.bool)}, [2]))
     assert torch.equal(frozen.var, before)
-
-
-def test_check_hide_names_the_index_and_the_size():
-    from ctrnn_torchrl.envs.pomdp import check_hide
-
-    assert check_hide("Pendulum-v1", [-1]) == [-1]
-    for hide, needle in (([3], "index 3 is outside Pendulum-v1's observation of 3"), ([0, 1, 2], "every entry"),
-                         ([2, -1], "twice")):
-        with pytest.raises(ValueError, match=needle):
-            check_hide("Pendulum-v1", hide)

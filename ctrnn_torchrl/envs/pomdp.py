@@ -19,43 +19,10 @@ from torchrl.envs import RewardSum, Transform, TransformedEnv
 from .gym import gym_spec, make_gym_env
 from .pendulum import make_swingup_env
 
-__all__ = ["SWINGUP", "DiscountedReturnScaling", "check_hide", "episode_steps", "gSDEResample", "make_task_env"]
+__all__ = ["SWINGUP", "DiscountedReturnScaling", "episode_steps", "gSDEResample", "make_task_env"]
 
 #: The task name of the paper's swing-up from the angle alone (120-step trials from rest).
 SWINGUP = "swingup"
-
-
-def check_hide(env_id: str, hide: Sequence[int]) -> list[int]:
-    """``hide`` checked against ``env_id``'s observation: distinct in-range indices that leave one entry visible.
-
-    Raises ``ValueError`` naming the index and the observation's size, before any env is stepped.
-
-    Examples:
-        >>> check_hide("CartPole-v1", [1, 3])
-        [1, 3]
-        >>> check_hide("Pendulum-v1", [99])
-        Traceback (most recent call last):
-        ...
-        ValueError: hide: index 99 is outside Pendulum-v1's observation of 3 entries (valid: -3..2).
-    """
-    import gymnasium
-
-    spec = gym_spec(env_id)
-    env = gymnasium.make(spec.id)
-    shape = env.observation_space.shape
-    env.close()
-    if shape is None or len(shape) != 1:
-        raise ValueError(f"{spec.id}: needs a one-dimensional box observation, got shape {shape}.")
-    n = shape[0]
-    hide = [int(i) for i in hide]
-    for i in hide:
-        if not -n <= i < n:
-            raise ValueError(f"hide: index {i} is outside {spec.id}'s observation of {n} entries (valid: {-n}..{n - 1}).")
-    if len({i % n for i in hide}) != len(hide):
-        raise ValueError(f"hide: an entry is named twice in {hide}.")
-    if len(hide) >= n:
-        raise ValueError(f"hide: {hide} hides every entry of {spec.id}'s observation of {n} entries.")
-    return hide
 
 
 def episode_steps(task: str) -> int:

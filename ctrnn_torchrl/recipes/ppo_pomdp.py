@@ -52,8 +52,8 @@ from torchrl.record.loggers import CSVLogger
 
 from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
-from ..envs import gym_spec
-from ..envs.pomdp import SWINGUP, DiscountedReturnScaling, check_hide, gSDEResample, make_task_env
+from ..envs import check_hide, gym_spec
+from ..envs.pomdp import SWINGUP, DiscountedReturnScaling, gSDEResample, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.cores import CORES, CTRNN_DEFAULTS, core_parameters, make_core
 

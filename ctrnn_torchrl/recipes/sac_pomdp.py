@@ -49,8 +49,8 @@ from torchrl.record.loggers import CSVLogger
 from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
-from ..envs import gym_spec, make_swingup_env
-from ..envs.pomdp import SWINGUP, check_hide, make_task_env
+from ..envs import check_hide, gym_spec, make_swingup_env
+from ..envs.pomdp import SWINGUP, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.cores import KINDS, core_parameters, make_core
 from ..objectives.recurrent_sac import RecurrentSACLoss
