@@ -76,7 +76,7 @@ def measure(n: int, k: int, epochs: int, updates: int) -> dict:
         indices.pop("prediction_index")
         # alive: the buffers that the pointers in args point into
         args, *alive = rollout_kernel_args(learners._kernel_env, cell, config.max_steps, learners.noise.noise.clone(),
-                                           weights, action_low=low, action_high=high, **indices)
+                                           action_low=low, action_high=high, **indices)
     lib = _native.library()
     # the rollout kernel alone, its arguments and output buffers allocated beforehand (no tensordict assembly)
     out["collect_floor"] = _best(lambda: lib.rollout(*args), 5)

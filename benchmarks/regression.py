@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -31,8 +32,6 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 UPDATES = 12
 SEEDS = [0, 1, 2]
-# Keys that a refactoring may drop (a copy of another key, or a field whose switch was deleted).
-DROPPABLE = ("train_reward",)
 
 
 def settings(native: bool) -> dict:
@@ -197,18 +196,21 @@ def _same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
-def compare(before: str, after: str, dead_fields=()) -> int:
+def compare(before: str, after: str, allow=()) -> int:
+    """Every entry of ``before`` against ``after``; ``allow``: regular expressions of entries that may be absent
+    from ``after`` or differ (e.g. the config entries of a deleted field), each reported by count."""
     a, b = torch.load(before, weights_only=False), torch.load(after, weights_only=False)
-
-    def droppable(key):
-        return any(d in key for d in DROPPABLE) or any(key.endswith(f"/config/{f}") for f in dead_fields)
-
-    only_a = sorted(k for k in set(a) - set(b) if not droppable(k))
+    patterns = [re.compile(p) for p in allow]
+    allowed = {k for k in a if any(p.search(k) for p in patterns)}
+    only_a = sorted(set(a) - set(b) - allowed)
     only_b = sorted(set(b) - set(a))
-    differ = sorted(k for k in set(a) & set(b) if not _same(a[k], b[k]))
-    tensors = sum(torch.is_tensor(a[k]) for k in set(a) & set(b))
-    dropped = len([k for k in set(a) - set(b) if droppable(k)])
-    print(f"{len(set(a) & set(b))} entries compared ({tensors} tensors by torch.equal), {dropped} droppable dropped")
+    same = {k for k in set(a) & set(b) if _same(a[k], b[k])}
+    differ = sorted(set(a) & set(b) - same - allowed)
+    tensors = sum(torch.is_tensor(a[k]) for k in same)
+    print(f"{len(same)} entries equal ({tensors} tensors by torch.equal) of {len(a)} before, {len(b)} after")
+    for p in patterns:
+        hits = [k for k in allowed if p.search(k) and not (k in same)]
+        print(f"  allowed to differ or go, {p.pattern!r}: {len(hits)} entries")
     for title, keys in (("only in before", only_a), ("only in after", only_b), ("different", differ)):
         if keys:
             print(f"{title} ({len(keys)}):")
@@ -226,13 +228,13 @@ def main() -> None:
     cmp = sub.add_parser("compare")
     cmp.add_argument("before")
     cmp.add_argument("after")
-    cmp.add_argument("--dead-fields", nargs="*", default=[],
-                     help="LearnerConfig fields deleted since 'before' (their config entries may be absent)")
+    cmp.add_argument("--allow", nargs="*", default=[],
+                     help="regular expressions of entries that may be absent after or differ (each one reported)")
     args = parser.parse_args()
     if args.cmd == "record":
         record(args.path)
     else:
-        sys.exit(compare(args.before, args.after, args.dead_fields))
+        sys.exit(compare(args.before, args.after, args.allow))
 
 
 if __name__ == "__main__":

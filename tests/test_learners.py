@@ -75,29 +75,6 @@ def test_policy_of_one_learner_replays_its_noise_free_trial():
         learners.policy_of(2)
 
 
-def test_reward_power_shapes_what_is_learnt_not_what_is_reported():
-    learners = BatchedLearners([0, 1], SMALL, [{}, {"reward_power": 3.0}])
-    result = learners.run_trial()
-    rollout = result["rollout"]
-    reward, shaped = rollout.get(("next", "reward")), rollout.get(("next", "train_reward"))
-    torch.testing.assert_close(shaped[0], reward[0])
-    torch.testing.assert_close(shaped[1], reward[1] ** 3)  # no over-rotation in a first trial
-    assert result["returns"][1] == pytest.approx(float(reward[1].sum()), rel=1e-5)
-    stored = learners.buffers[1].all_trials()
-    assert stored["total_reward"][0, 0, 0] == pytest.approx(float((reward[1] ** 3).sum()), rel=1e-5)
-
-
-def test_train_latest_adds_the_trial_just_collected():
-    learners = BatchedLearners([0, 1], SMALL.replace(train_latest=True))
-    for _ in range(6):
-        result = learners.run_trial()
-    batch = learners._training_batch(result["rollout"])
-    assert batch.shape == (2, min(SMALL.train_trials, max(map(len, learners.buffers))) + 1, 120)
-    last = [len(b) if len(b) < SMALL.train_trials else SMALL.train_trials for b in learners.buffers]
-    for k in range(2):
-        torch.testing.assert_close(batch[k, last[k]]["action"], result["rollout"][k]["action"])
-
-
 def test_trials_per_update_runs_k_trials_per_learner_then_trains_once():
     learners = BatchedLearners([0, 1], SMALL.replace(trials_per_update=3, lr_end=0.004, lr_decay_trials=6))
     first = learners.params.clone()
@@ -186,7 +163,7 @@ def test_config_is_frozen_and_checks_every_field():
                        ({"sigma_end": float("nan")}, "sigma_end"), ({"sigma_start": -1.0}, "sigma_start"),
                        ({"train_on": "worst"}, "train_on must be one of"), ({"learn_tau": 1}, "learn_tau must be True"),
                        ({"tau": [5.0, -1.0]}, "tau must be"), ({"threshold_window": 0}, "threshold_window"),
-                       ({"gate_lambda": 1.5}, "gate_lambda")]:
+                       ({"train_on": "best_recent"}, "train_on must be one of")]:
         with pytest.raises(ValueError, match=match):
             LearnerConfig(**bad)
         with pytest.raises(ValueError, match=match):
@@ -196,9 +173,9 @@ def test_config_is_frozen_and_checks_every_field():
 def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
     """Batch invariance: native rollouts and BPTT compute each learner alone (torch.equal, not allclose)."""
     config = LearnerConfig(epochs=3, train_trials=4, trials_per_update=3, sigma_decay_trials=9, lr_end=0.004,
-                           lr_decay_trials=12, gate_lambda=0.5)
+                           lr_decay_trials=12)
     settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2},
-                {"phi": 50.0, "tau_value": 5.0, "reward_power": 2.0}]
+                {"phi": 50.0, "tau_value": 5.0, "sigma_end": 0.01}]
     batched = BatchedLearners([0, 1, 2], config, settings)
     alone = BatchedLearners([1], config, settings[1:2])
     assert batched.native and alone.native
@@ -211,13 +188,12 @@ def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
     assert torch.equal(batched.evaluate()[1].get("action"), alone.evaluate()[0].get("action"))
 
 
-@pytest.mark.parametrize("change", [{"keep_balance": True}, {"keep_best_margin": 1.0}])
-def test_the_balance_tests_need_an_env_with_the_true_angle(change):
+def test_the_balance_test_needs_an_env_with_the_true_angle():
     from ctrnn_torchrl.envs import make_gym_env
 
     def factory(batch):
         return make_gym_env("Pendulum-v1", batch, hide=[2], seeds=0)
 
-    with pytest.raises(ValueError, match=rf"{next(iter(change))}.*\('truth', 'theta'\)"):
-        BatchedLearners([0], LearnerConfig(max_steps=200, **change), env_factory=factory)
+    with pytest.raises(ValueError, match=r"keep_balance.*\('truth', 'theta'\)"):
+        BatchedLearners([0], LearnerConfig(max_steps=200, keep_balance=True), env_factory=factory)
     BatchedLearners([0], LearnerConfig(max_steps=200), env_factory=factory)  # without them it runs

@@ -84,15 +84,14 @@ def _declare(lib) -> None:
         getattr(lib, f"scan_forward_{suffix}").argtypes = [_P] * 13
         getattr(lib, f"scan_backward_{suffix}").argtypes = [_P] * 14
         getattr(lib, f"sigmoid_{suffix}").argtypes = [i64, _P, _P]
-        getattr(lib, f"discounted_reverse_cumsum_{suffix}").argtypes = [i64, i64, _P, _P, _P]
-        getattr(lib, f"train_epochs_{suffix}").argtypes = [_P] * 16
+        getattr(lib, f"train_epochs_{suffix}").argtypes = [_P] * 15
         real = ctypes.c_float if suffix == "f32" else ctypes.c_double
         getattr(lib, f"ou_filter_{suffix}").argtypes = [i64, i64, _P, real, real, _P]
     lib.pendulum_advance.argtypes = [i64, _P, _P, _P, f64, f64, f64, i64, i64]
     lib.rollout.argtypes = [_P] * 6
-    lib.train_epochs_lanes_f32.argtypes = [_P] * 16
+    lib.train_epochs_lanes_f32.argtypes = [_P] * 15
     for name in ("scan_forward_f32", "scan_forward_f64", "scan_backward_f32", "scan_backward_f64",
-                 "sigmoid_f32", "sigmoid_f64", "discounted_reverse_cumsum_f32", "discounted_reverse_cumsum_f64",
+                 "sigmoid_f32", "sigmoid_f64",
                  "train_epochs_f32", "train_epochs_f64", "ou_filter_f32", "ou_filter_f64",
                  "pendulum_advance", "rollout", "train_epochs_lanes_f32"):
         getattr(lib, name).restype = None

@@ -45,11 +45,10 @@
 
 __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims, const int64_t *rec, const float *coefs, const float *learner,
                             const float *obs, const float *next_obs, const float *u_real, const float *reward,
-                            const uint8_t *mask, const float *value0, const float *gate_in, float **p,
+                            const uint8_t *mask, const float *value0, float **p,
                             float **adam_m, float **adam_v, const double *adam, double *out) {
     const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
     const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
-    const int64_t normalize = dims[12];
     const float c_pred = coefs[0], c_value = coefs[1], c_action = coefs[2], dt = coefs[3];
     const int64_t MT = M * T;
     const int64_t sizes[5] = {I * H, R * H, H, H * S, S};
@@ -63,11 +62,10 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
     lane_t *ob = malloc(sizeof(lane_t) * MT * I), *nob = malloc(sizeof(lane_t) * MT * (P > 0 ? P : 1));
     lane_t *ur = malloc(sizeof(lane_t) * MT), *rw = malloc(sizeof(lane_t) * MT), *mk = malloc(sizeof(lane_t) * MT);
     lane_t *v0 = value0 ? malloc(sizeof(lane_t) * MT) : NULL;
-    lane_t *gi = gate_in ? malloc(sizeof(lane_t) * MT) : NULL;
     lane_t *sr = malloc(sizeof(lane_t) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(lane_t) * MT * H);
     lane_t *sy = malloc(sizeof(lane_t) * MT * S), *sprev = malloc(sizeof(lane_t) * MT * S);
     lane_t *act = malloc(sizeof(lane_t) * MT * S), *g_act = malloc(sizeof(lane_t) * MT * S);
-    lane_t *td = malloc(sizeof(lane_t) * MT), *adv = malloc(sizeof(lane_t) * MT);
+    lane_t *td = malloc(sizeof(lane_t) * MT);
     lane_t *u = malloc(sizeof(lane_t) * S), *d = malloc(sizeof(lane_t) * H), *z = malloc(sizeof(lane_t) * S);
     lane_t *gu = malloc(sizeof(lane_t) * S), *gy = malloc(sizeof(lane_t) * S), *gh = malloc(sizeof(lane_t) * H);
     lane_t *gr = malloc(sizeof(lane_t) * (R > 0 ? R : 1));
@@ -76,7 +74,7 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
     lane_t *decay = coef, *gain = coef + S, *offset = coef + 2 * S;
     for (int64_t g0 = 0; g0 < E; g0 += LANES) {
         int live[LANES];
-        lane_t phi, kk, lam, inv;
+        lane_t phi, kk, inv;
         double count[LANES];
         LOOP live[l] = g0 + l < E;
         /* gather */
@@ -93,9 +91,8 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
             }
             for (int q = 0; q < 3; q++)
                 for (int64_t s = 0; s < S; s++) coef[q * S + s][l] = p[5 + q][e * S + s];
-            phi[l] = learner[e * 3];
-            kk[l] = dt / learner[e * 3 + 1];
-            lam[l] = learner[e * 3 + 2];
+            phi[l] = learner[e * 2];
+            kk[l] = dt / learner[e * 2 + 1];
             count[l] = 0.0;
             for (int64_t i = 0; i < MT; i++) {
                 const int on = live[l] && mask[e * MT + i];
@@ -106,7 +103,6 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
                 ur[i][l] = u_real[e * MT + i];
                 rw[i][l] = reward[e * MT + i];
                 if (v0) v0[i][l] = value0[e * MT + i];
-                if (gi) gi[i][l] = gate_in[e * MT + i];
             }
             inv[l] = (float)(1.0 / (count[l] > 1.0 ? count[l] : 1.0));
         }
@@ -134,7 +130,7 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
                     for (int64_t s = 0; s < S; s++) LOOP act[i * S + s][l] = sig_f32(u[s][l]);
                 }
             }
-            /* Eq. 5, the gate's input */
+            /* Eq. 5 */
             for (int64_t i = 0; i < MT; i++) {
                 const int last = (i % T) == T - 1;
                 LOOP {
@@ -142,30 +138,6 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
                     const float v = (v0 ? v0[i][l] : act[i * S + vi][l]) * m;
                     const float vn = last ? 0.0f : (v0 ? v0[i + 1][l] : act[(i + 1) * S + vi][l]) * mk[i + 1][l];
                     td[i][l] = ((1.0f - kk[l]) * vn + kk[l] * rw[i][l] * m - v) * m;
-                    adv[i][l] = td[i][l];
-                }
-            }
-            LOOP {
-                if (lam[l] > 0) {
-                    const float c = (1.0f - kk[l]) * lam[l];
-                    for (int64_t b = 0; b < M; b++) {
-                        float a = 0;
-                        for (int64_t t = T - 1; t >= 0; t--) {
-                            a = td[b * T + t][l] + c * a;
-                            adv[b * T + t][l] = a * mk[b * T + t][l];
-                        }
-                    }
-                }
-            }
-            if (normalize) {
-                LOOP {
-                    double sum = 0, sq = 0;
-                    for (int64_t i = 0; i < MT; i++) if (mk[i][l] != 0.0f) sum += adv[i][l];
-                    const float mean = (float)(sum / (count[l] > 1.0 ? count[l] : 1.0));
-                    for (int64_t i = 0; i < MT; i++) if (mk[i][l] != 0.0f) { double dd = adv[i][l] - mean; sq += dd * dd; }
-                    float sd = (float)sqrt(sq / (count[l] > 1.0 ? count[l] : 1.0));
-                    if (sd < 1e-8f) sd = 1e-8f;
-                    for (int64_t i = 0; i < MT; i++) adv[i][l] = mk[i][l] != 0.0f ? (adv[i][l] - mean) / sd : 0.0f;
                 }
             }
             /* the gradients of the three mean losses (Eqs. 12-13) w.r.t. the activations */
@@ -178,7 +150,7 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
                     const float v = act[i * S + vi][l];
                     const float stored = v0 ? v0[i][l] : v;
                     const float dv = v - (stored + td[i][l]);
-                    const float gx = gi && isfinite(gi[i][l]) ? gi[i][l] : phi[l] * adv[i][l];
+                    const float gx = phi[l] * td[i][l];
                     const float gate = 1.0f / (1.0f + exp_f32(-gx));
                     const float du = act[i * S + ai][l] - ur[i][l];
                     l_val[l] += 0.5 * (double)dv * (double)dv;
@@ -270,8 +242,8 @@ __attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims,
             }
         }
     }
-    free(w); free(am); free(av); free(coef); free(ob); free(nob); free(ur); free(rw); free(mk); free(v0); free(gi);
-    free(sr); free(sh); free(sy); free(sprev); free(act); free(g_act); free(td); free(adv);
+    free(w); free(am); free(av); free(coef); free(ob); free(nob); free(ur); free(rw); free(mk); free(v0);
+    free(sr); free(sh); free(sy); free(sprev); free(act); free(g_act); free(td);
     free(u); free(d); free(z); free(gu); free(gy); free(gh); free(gr); free(acc);
 }
 #undef LOOP
@@ -354,8 +326,7 @@ static inline float observe_angle(float theta, int64_t mapping) {
 
 /* dims: E, B, T, I, H, S, R, value_idx, action_idx, noise_len, max_steps, substeps, integrator, mapping, full_obs
  * envp: a, b, h, inertia, max_torque, velocity_scale, action_low, action_high, over_rotation
- * params: w_in [E,I,H], w_rec [E,R,H], b_h [E,H], w_out [E,H,S], b_out [E,S], decay, gain, offset [E,S],
- *   then the state-dependent exploration weights [E,B,H] (the action gets sum_j w_j (h_j - 0.5)) or NULL
+ * params: w_in [E,I,H], w_rec [E,R,H], b_h [E,H], w_out [E,H,S], b_out [E,S], decay, gain, offset [E,S]
  * noise [E,B,noise_len] (action units). outs, all [E,B,T,...]:
  *  0 obs [I] f32, 1 theta f32, 2 theta_dot f32, 3 state [S] f32, 4 is_init u8, 5 step_count i64,
  *  6 episode_reward f32, 7 act [S] f32, 8 next state [S] f32, 9 action f32, 10 next obs [I] f32,
@@ -381,7 +352,6 @@ __attribute__((optimize("O3"))) void rollout(const int64_t *dims, const int64_t 
     float *o_nth = outs[11], *o_nthd = outs[12], *o_rew = outs[13], *o_ner = outs[14];
     int64_t *o_nstep = outs[15];
     uint8_t *o_term = outs[16], *o_trunc = outs[17];
-    const float *sde = params[8]; /* [E, B, H] or NULL */
     typedef float fl[RL];
     fl *u = malloc(sizeof(fl) * S), *r = malloc(sizeof(fl) * (R > 0 ? R : 1)), *hid = malloc(sizeof(fl) * H);
     fl *d = malloc(sizeof(fl) * H), *z = malloc(sizeof(fl) * S), *y = malloc(sizeof(fl) * S);
@@ -443,14 +413,6 @@ __attribute__((optimize("O3"))) void rollout(const int64_t *dims, const int64_t 
                     const int64_t st = step[l] < NL ? step[l] : NL - 1;
                     av = av + noise[tb[l] * NL + st];
                     action[l] = av;
-                }
-                if (sde) {
-                    for (int l = 0; l < RL; l++) {
-                        const float *wz = sde + tb[l] * H;
-                        float eps = 0.0f;
-                        for (int64_t j = 0; j < H; j++) eps = eps + wz[j] * (hid[j][l] - 0.5f);
-                        action[l] = action[l] + eps;
-                    }
                 }
                 RLOOP {
                     float av = action[l];
@@ -699,46 +661,34 @@ void FN(ou_filter)(int64_t rows, int64_t T, const REAL *eps, REAL a, REAL scale,
     }
 }
 
-/* out[r, t] = sum_{l >= 0} c[r]^l x[r, t + l] over rows [rows, T] (a discounted sum of what is still to come). */
-void FN(discounted_reverse_cumsum)(int64_t rows, int64_t T, const REAL *x, const REAL *c, REAL *out) {
-    for (int64_t r = 0; r < rows; r++) {
-        REAL acc = 0;
-        for (int64_t t = T - 1; t >= 0; t--) {
-            acc = x[r * T + t] + c[r] * acc;
-            out[r * T + t] = acc;
-        }
-    }
-}
-
 
 /* ---------------------------------------------------------------- one update's training, fused
  * The epochs of Adam on the actor-critic loss of Eqs. 12-13 (CTRNNActorCriticLoss) for each learner:
  * forward over its trials, the TD error (Eq. 5), the value target V + r_hat (Eq. 12), the gate
- * sigma(phi A) (Eq. 13, A = r_hat or its lambda-discounted sum, optionally standardised), the
+ * sigma(phi r_hat) (Eq. 13), the
  * gradients of the three losses (each a mean over the learner's valid steps), BPTT, one Adam step.
  * dims: E, M, T, I, H, S, R, epochs, P (prediction units), pred_idx (-1 none), value_idx, action_idx,
- *       gate_normalize, recompute
+ *       recompute
  * coefs: prediction_coeff, value_coeff, action_coeff, dt
- * learner [E, 3]: phi, tau_value, gate_lambda
- * data: obs [E,M,T,I], next_obs [E,M,T,P], u_real [E,M,T], reward [E,M,T], mask [E,M,T] u8, value0 [E,M,T] or NULL,
- *   gate_in [E,M,T] or NULL (where finite, the gate is sigma(gate_in) instead of sigma(phi A))
+ * learner [E, 2]: phi, tau_value
+ * data: obs [E,M,T,I], next_obs [E,M,T,P], u_real [E,M,T], reward [E,M,T], mask [E,M,T] u8, value0 [E,M,T] or NULL
  * p: w_in, w_rec, b_h, w_out, b_out (updated in place), decay, gain, offset
  * adam_m, adam_v: the five weights' Adam moments (updated in place); adam: lr, beta1, beta2, eps, step0
  * out [E, 6]: the last epoch's loss_prediction, loss_value, loss_action (each before its coefficient),
  *   sum of r_hat over valid steps, valid steps, max V over valid steps. */
 void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs, const REAL *learner,
                       const REAL *obs, const REAL *next_obs, const REAL *u_real, const REAL *reward,
-                      const uint8_t *mask, const REAL *value0, const REAL *gate_in, REAL **p, REAL **adam_m,
+                      const uint8_t *mask, const REAL *value0, REAL **p, REAL **adam_m,
                       REAL **adam_v, const double *adam, double *out) {
     const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
     const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
-    const int64_t normalize = dims[12]; /* dims[13]: recompute (value0 == NULL) */
+    /* dims[12]: recompute (value0 == NULL) */
     const REAL c_pred = coefs[0], c_value = coefs[1], c_action = coefs[2], dt = coefs[3];
     const int64_t MT = M * T;
     REAL *sr = malloc(sizeof(REAL) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(REAL) * MT * H);
     REAL *sy = malloc(sizeof(REAL) * MT * S), *sprev = malloc(sizeof(REAL) * MT * S);
     REAL *states = malloc(sizeof(REAL) * MT * S), *act = malloc(sizeof(REAL) * MT * S);
-    REAL *g_act = malloc(sizeof(REAL) * MT * S), *td = malloc(sizeof(REAL) * MT), *adv = malloc(sizeof(REAL) * MT);
+    REAL *g_act = malloc(sizeof(REAL) * MT * S), *td = malloc(sizeof(REAL) * MT);
     REAL *u0 = calloc(M * S, sizeof(REAL)), *g_u0 = malloc(sizeof(REAL) * M * S);
     uint8_t *active = malloc(M);
     const int64_t sizes[5] = {I * H, R * H, H, H * S, S};
@@ -749,7 +699,7 @@ void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs
     grads[0] = NULL; grads[1] = g_u0;
     const double lr = adam[0], b1 = adam[1], b2 = adam[2], eps = adam[3], step0 = adam[4];
     for (int64_t e = 0; e < E; e++) {
-        const REAL phi = learner[e * 3], tau_v = learner[e * 3 + 1], lam = learner[e * 3 + 2];
+        const REAL phi = learner[e * 2], tau_v = learner[e * 2 + 1];
         const REAL k = dt / tau_v;
         const REAL *ob = obs + e * MT * I, *nob = next_obs + e * MT * P, *ur = u_real + e * MT;
         const REAL *rw = reward + e * MT, *v0 = value0 ? value0 + e * MT : NULL;
@@ -779,33 +729,13 @@ void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs
                     td[i] = (((REAL)1 - k) * vn + k * rw[i] * m - v) * m;
                 }
             }
-            for (int64_t i = 0; i < MT; i++) adv[i] = td[i];
-            if (lam > 0) {
-                const REAL c = ((REAL)1 - k) * lam;
-                for (int64_t b = 0; b < M; b++) {
-                    REAL acc = 0;
-                    for (int64_t t = T - 1; t >= 0; t--) {
-                        acc = td[b * T + t] + c * acc;
-                        adv[b * T + t] = acc * (mk[b * T + t] ? (REAL)1 : (REAL)0);
-                    }
-                }
-            }
-            if (normalize) {
-                double sum = 0, sq = 0;
-                for (int64_t i = 0; i < MT; i++) if (mk[i]) sum += adv[i];
-                const REAL mean = (REAL)(sum / (count > 1.0 ? count : 1.0));
-                for (int64_t i = 0; i < MT; i++) if (mk[i]) { double d = adv[i] - mean; sq += d * d; }
-                REAL sd = (REAL)sqrt(sq / (count > 1.0 ? count : 1.0));
-                if (sd < (REAL)1e-8) sd = (REAL)1e-8;
-                for (int64_t i = 0; i < MT; i++) adv[i] = mk[i] ? (adv[i] - mean) / sd : (REAL)0;
-            }
             memset(g_act, 0, sizeof(REAL) * MT * S);
             for (int64_t i = 0; i < MT; i++) {
                 if (!mk[i]) continue;
                 const REAL v = act[i * S + vi];
                 const REAL stored = v0 ? v0[i] : v;
                 const REAL dv = v - (stored + td[i]);
-                const REAL gx = gate_in && isfinite(gate_in[e * MT + i]) ? gate_in[e * MT + i] : phi * adv[i];
+                const REAL gx = phi * td[i];
                 const REAL gate = (REAL)1 / ((REAL)1 + FN(exp)(-gx));
                 const REAL du = act[i * S + ai] - ur[i];
                 l_val += 0.5 * (double)dv * (double)dv;
@@ -845,7 +775,7 @@ void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs
             }
         }
     }
-    free(sr); free(sh); free(sy); free(sprev); free(states); free(act); free(g_act); free(td); free(adv);
+    free(sr); free(sh); free(sy); free(sprev); free(states); free(act); free(g_act); free(td);
     free(u0); free(g_u0); free(active); free(gcoef);
     for (int k = 0; k < 5; k++) free(grads[k + 2]);
 }

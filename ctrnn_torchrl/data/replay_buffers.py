@@ -145,20 +145,11 @@ class ConsolidationReplayBuffer(TensorDictReplayBuffer):
             raise ValueError(f"k must be a positive int, got k={k!r}.")
         return self._take(self._order()[-k:])
 
-    def best(self, k: int, *, since: int | None = None) -> TensorDictBase:
-        """The (at most) ``k`` stored trials with the highest totals, best first (a copy).
-
-        Ties go to the trial offered first. With ``since``, only the trials
-        offered at or after that index (``"trial_index"``) are candidates, e.g.
-        ``since=rb.trials_offered - 100`` for the best of the last 100 offered
-        (all of them if none is that recent).
-        """
+    def best(self, k: int) -> TensorDictBase:
+        """The (at most) ``k`` stored trials with the highest totals, best first, ties to the first offered (a copy)."""
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive int, got k={k!r}.")
         order = self._order()
-        if since is not None:
-            recent = order[self._column(TRIAL_INDEX_KEY)[order] >= since]
-            order = recent if recent.numel() else order
         totals = self._column(TOTAL_REWARD_KEY)[order]
         return self._take(order[totals.argsort(descending=True, stable=True)[:k]])
 

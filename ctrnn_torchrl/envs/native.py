@@ -81,7 +81,7 @@ def cell_weights(cell) -> list[torch.Tensor]:
         return [t.unsqueeze(0) for t in out] if w[0].dim() == 2 else out
 
 
-def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, weights=None, sde=None, *,
+def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, *,
                         value_index: int, action_index: int, action_low: float, action_high: float):
     """The ``rollout`` kernel's arguments and its output buffers, for :func:`native_rollout` (or a benchmark
     that times the bare call): ``lib.rollout(*args)`` fills ``outs``. ``args`` are pointers into ``outs``
@@ -89,7 +89,7 @@ def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, weigh
     obs_size = 1 if spec["velocity_scale"] is None else 2
     if cell.input_size != obs_size:
         raise ValueError(f"the cell takes {cell.input_size} inputs, the env observes {obs_size}.")
-    params = cell_weights(cell) if weights is None else weights
+    params = cell_weights(cell)
     n = params[0].shape[0]
     total = math.prod(spec["batch_size"])
     if total % n:
@@ -115,10 +115,8 @@ def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, weigh
         torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
         torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8),
     ]
-    if sde is not None:
-        sde = sde.to(torch.float32).reshape(n, k, cell.hidden_size).contiguous()
-    keep = (dims, envp, params, sde, noise, cell._rec_idx)
-    args = (_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array([*params, sde]),
+    keep = (dims, envp, params, noise, cell._rec_idx)
+    args = (_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array(params),
             _native.ptr(noise), _native.ptr_array(outs))
     return args, outs, keep
 
@@ -128,8 +126,6 @@ def native_rollout(
     cell,
     steps: int,
     noise: torch.Tensor,
-    weights: list[torch.Tensor] | None = None,
-    sde: torch.Tensor | None = None,
     *,
     value_index: int,
     action_index: int,
@@ -146,12 +142,6 @@ def native_rollout(
             stacked parameters (inside ``params.to_module(cell)``).
         steps: the rollout length.
         noise: the action noise ``batch + (L,)`` in action units, indexed by the step count.
-        weights: the networks' parameters (:func:`cell_weights`), ``E`` of them
-            for a batch of ``E x B`` pendulums (default: the cell's own); e.g.
-            one perturbed network per pendulum.
-        sde: state-dependent exploration, ``batch + (H,)`` weights per pendulum:
-            its action gets ``sum_j sde_j (h_j - 0.5)`` on top of ``noise``
-            (``h``: the hidden units, Eq. 6).
 
     Keyword Args:
         value_index, action_index, prediction_index: the output units the head reads.
@@ -164,7 +154,7 @@ def native_rollout(
     """
     lib = _native.library()
     batch = spec["batch_size"]
-    args, outs, _keep = rollout_kernel_args(spec, cell, steps, noise, weights, sde, value_index=value_index,
+    args, outs, _keep = rollout_kernel_args(spec, cell, steps, noise, value_index=value_index,
                                             action_index=action_index, action_low=action_low, action_high=action_high)
     lib.rollout(*args)
     T, obs_size = int(steps), outs[0].shape[-1]
@@ -245,9 +235,8 @@ def policy_rollout(env, policy, steps: int, *, break_when_any_done: bool = True)
     if spec is None or spec["batch_size"] != () or cell is None or len(policy) != 2:
         return env.rollout(steps, policy, break_when_any_done=break_when_any_done)
     spec = {**spec, "batch_size": (1,)}
-    weights = cell_weights(cell)  # one network: [1, ...]
     keys, indices = rollout_layout(module, head)
-    out = native_rollout(spec, cell, steps, torch.zeros(1, 1), weights, action_low=head.low, action_high=head.high,
+    out = native_rollout(spec, cell, steps, torch.zeros(1, 1), action_low=head.low, action_high=head.high,
                          keys=keys, **indices)[0]
     if break_when_any_done:
         done = out.get(("next", "done")).squeeze(-1)

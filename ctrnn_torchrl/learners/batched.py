@@ -19,15 +19,11 @@ from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env, swingup_env_kwargs
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
-from ..modules.fused import discounted_reverse_cumsum
 from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
 from ..envs.native import cell_weights, native_rollout, rollout_layout, swingup_kernel_env
 
 __all__ = ["BatchedLearners"]
-
-# The reward the learners train on: the task's (``"reward"``, what is reported) shaped by ``reward_power``.
-TRAIN_REWARD = "train_reward"
 
 # What a stored trial keeps: what the loss reads, plus the true state for the figures (where the env has it).
 TRIAL_KEYS = (
@@ -37,14 +33,13 @@ TRIAL_KEYS = (
     "ctrnn_context",
     ("next", "observation"),
     ("next", "reward"),
-    ("next", TRAIN_REWARD),
     ("next", "terminated"),
     ("next", "truth", "theta"),
     ("next", "truth", "theta_dot"),
 )
 
 # What the loss reads of a stored trial.
-LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", TRAIN_REWARD), "mask", "state_value")
+LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", "reward"), "mask", "state_value")
 
 
 class BatchedLearners:
@@ -138,13 +133,12 @@ class BatchedLearners:
         low, high = float(spec.space.low.min()), float(spec.space.high.max())
         self.action_range = (low, high)
         needs_truth = [name for name, on in (("keep_balance", config.keep_balance),
-                                             ("keep_best_margin", config.keep_best_margin is not None),
                                              ("evaluate_every_update", evaluate_every_update)) if on]
         if needs_truth and ("truth", "theta") not in self.env.observation_spec.keys(True, True):
             raise ValueError(
                 f"{', '.join(needs_truth)} test(s) the noise-free balance, which reads the true angle "
                 "('truth', 'theta'): the env has none (a swing-up env from make_swingup_env has it); "
-                "set keep_balance=False, keep_best_margin=None."
+                "set keep_balance=False."
             )
         # Output units: the predicted observation, then V, then U (Sec. 2.3); V and U are fed back.
         value_index, action_index = obs_size, obs_size + 1
@@ -173,8 +167,6 @@ class BatchedLearners:
             self.module,
             phi=per("phi"),
             tau_value=per("tau_value"),
-            gate_lambda=per("gate_lambda"),
-            gate_normalize=config.gate_normalize,
             action_low=low,
             action_high=high,
             prediction_coeff=config.prediction_coeff,
@@ -187,7 +179,6 @@ class BatchedLearners:
             ensemble_params=self.params,
             fused=True,
         )
-        self.loss.set_keys(reward=TRAIN_REWARD)
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
         # Stepped once a trial; a constant factor 1 unless lr_end is set.
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
@@ -197,7 +188,7 @@ class BatchedLearners:
         self.buffers = [
             ConsolidationReplayBuffer(
                 capacity=config.capacity, ratio=config.threshold_ratio, window=config.threshold_window,
-                max_steps=config.max_steps, reward_key=("next", TRAIN_REWARD),
+                max_steps=config.max_steps,
             )
             for _ in range(n)
         ]
@@ -206,37 +197,11 @@ class BatchedLearners:
         self.native_train = self._native_train_ok()
         self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
         self.sigma_decay_trials = per("sigma_decay_trials")
-        self.sigma_after_hold = torch.tensor(
-            [float("nan") if c.sigma_after_hold is None else c.sigma_after_hold for c in self.configs]
-        )
-        self.held = torch.zeros(n, dtype=torch.bool)  # which learners have had a noisy hold
-        self.sigma_spread = per("sigma_spread")
-        self.sde_start = per("sde_noise")
-        self.sde_end = torch.tensor([c.sde_noise if c.sde_noise_end is None else c.sde_noise_end for c in self.configs])
-        self.param_start = per("param_noise")
-        self.param_end = torch.tensor(
-            [c.param_noise if c.param_noise_end is None else c.param_noise_end for c in self.configs]
-        )
-        self.reward_power = per("reward_power")
 
     def sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's exploration std (output units) at ``trial``.
-
-        The linear schedule from ``sigma_start`` to ``sigma_end``; with
-        ``sigma_after_hold`` set, a learner that has had a noisy hold explores
-        with at most that std from then on.
-        """
-        return self._after_hold(self._on_schedule(self.sigma_start, self.sigma_end, trial))
-
-    def _on_schedule(self, start: torch.Tensor, end: torch.Tensor, trial: int) -> torch.Tensor:
-        """``start`` -> ``end`` linearly over each learner's ``sigma_decay_trials``, then ``end``."""
+        """Each learner's exploration std (output units) at ``trial``: ``sigma_start`` -> ``sigma_end`` linearly."""
         frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
-        return start + frac * (end - start)
-
-    def _after_hold(self, value: torch.Tensor) -> torch.Tensor:
-        """``value`` capped at ``sigma_after_hold`` for the learners that have had a noisy hold (where it is set)."""
-        capped = self.held & ~torch.isnan(self.sigma_after_hold)
-        return torch.where(capped, torch.minimum(value, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), value)
+        return self.sigma_start + frac * (self.sigma_end - self.sigma_start)
 
     @torch.no_grad()
     def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
@@ -246,111 +211,43 @@ class BatchedLearners:
         """
         low, high = self.action_range
         sigma = torch.as_tensor(sigma, dtype=torch.float32)
-        if self.trials_per_update > 1 and bool((self.sigma_spread != 1).any()):
-            # sigma_spread: the K trials of an update explore at geometrically spaced stds around sigma
-            k = self.trials_per_update
-            steps = torch.linspace(-0.5, 0.5, k)
-            sigma = sigma.reshape(-1, 1).expand(self.n, k) * self.sigma_spread.view(-1, 1) ** steps.view(1, -1)
         self.noise.resample(sigma * (high - low), self.generators)  # output -> action units
-        weights = None
-        param_sigma = self.param_sigma(self.trial)
-        if bool((param_sigma > 0).any()):
-            if not self.native:
-                raise RuntimeError("param_noise needs the native rollout (the swing-up env and a C compiler).")
-            weights = self._perturbed_weights(param_sigma)
-        sde = None
-        sde_sigma = self.sde_sigma(self.trial)
-        if bool((sde_sigma > 0).any()):
-            if not self.native:
-                raise RuntimeError("sde_noise needs the native rollout (the swing-up env and a C compiler).")
-            h = self.module.cell.hidden_size
-            k = self.trials_per_update
-            w = torch.stack([torch.randn(k, h, generator=g) for g in self.generators])  # after the action noise
-            sde = w * (sde_sigma * (high - low) * 2.0 / h**0.5).view(-1, 1, 1)
-        rollout = self._rollout(self.env, self._kernel_env, self.config.max_steps, self.policy, self.noise.noise,
-                                weights=weights, sde=sde)
+        rollout = self._rollout(self.env, self._kernel_env, self.config.max_steps, self.policy, self.noise.noise)
         return self._trials(rollout)
-
-    def param_sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's std of the per-trial weight perturbation (``param_noise``) at ``trial``."""
-        return self._on_schedule(self.param_start, self.param_end, trial)
-
-    def _perturbed_weights(self, param_sigma: torch.Tensor) -> list[torch.Tensor]:
-        """One perturbed copy of each learner's network per trial, ``[N * K, ...]`` (state-dependent exploration).
-
-        Learner ``k``'s perturbations come from its own generator, after its action noise.
-        """
-        with self.params.to_module(self.module.cell):
-            base = cell_weights(self.module.cell)
-        k = self.trials_per_update
-        scope = self.config.param_noise_scope
-        action = self._indices["action_index"]
-        out = []
-        for i, w in enumerate(base):
-            w = w.unsqueeze(1).expand(self.n, k, *w.shape[1:]).clone()  # [N, K, ...]
-            if i < 5 and (scope == "all" or (i >= 3)):
-                eps = torch.stack([torch.randn(k, *w.shape[2:], generator=g) for g in self.generators])
-                eps = eps * param_sigma.view(-1, *[1] * (eps.dim() - 1))
-                if scope == "action":
-                    keep = torch.zeros(w.shape[-1], dtype=eps.dtype)
-                    keep[action] = 1.0
-                    eps = eps * keep
-                w = w + eps
-            out.append(w.reshape(self.n * k, *w.shape[2:]).contiguous())
-        return out
-
-    def sde_sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's state-dependent exploration scale (``sde_noise``) at ``trial``, on the sigma schedule."""
-        return self._after_hold(self._on_schedule(self.sde_start, self.sde_end, trial))
 
     @property
     def _indices(self) -> dict:
         """The output units the head reads (``value_index``, ``action_index``, ``prediction_index``)."""
         return rollout_layout(self.module, self.policy[1])[1]
 
-    def _rollout(self, env, spec, steps, policy, noise, weights=None, sde=None) -> TensorDictBase:
+    def _rollout(self, env, spec, steps, policy, noise) -> TensorDictBase:
         """``env.rollout(steps, policy)`` with every learner's network, or the same in one native call."""
         with self.params.to_module(self.module.cell):
             if spec is not None:
                 low, high = self.action_range
                 keys, indices = rollout_layout(self.module, self.policy[1])
-                return native_rollout(spec, self.module.cell, steps, noise, weights, sde, action_low=low,
+                return native_rollout(spec, self.module.cell, steps, noise, action_low=low,
                                       action_high=high, keys=keys, **indices)
             return env.rollout(steps, policy, break_when_any_done=False)
 
     def _trials(self, rollout: TensorDictBase) -> TensorDictBase:
-        """A rollout as stored trials: the reward trained on, the kept keys, the mask, the failure penalty."""
-        reward = rollout.get(("next", "reward"))
-        power = self.reward_power.view(-1, *[1] * (reward.dim() - 1))
-        rollout.set(("next", TRAIN_REWARD), torch.where(power == 1, reward, reward.clamp(min=0) ** power))
+        """A rollout as stored trials: the kept keys, the mask, the failure penalty (Sec. 3)."""
         rollout = rollout.select(*TRIAL_KEYS, strict=False)
         rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
-        steps = self.config.failure_penalty_steps
-        for key in ("reward", TRAIN_REWARD) if steps else ():
-            rollout = apply_failure_penalty(rollout, steps=steps, reward_key=("next", key))  # Sec. 3
+        if self.config.failure_penalty_steps:
+            rollout = apply_failure_penalty(rollout, steps=self.config.failure_penalty_steps)
         return rollout
 
     def _own(self, trials: TensorDictBase, k: int) -> TensorDictBase:
         """Learner ``k``'s trials of a :meth:`collect` result, as a batch of trials ``[K, T]``."""
         return trials[k : k + 1] if self.trials_per_update == 1 else trials[k]
 
-    def _training_batch(self, latest: TensorDictBase | None = None) -> TensorDictBase:
-        """Each learner's chosen stored trials (and ``latest``), padded (mask false) to one width: ``[N, M, T]``."""
+    def _training_batch(self) -> TensorDictBase:
+        """Each learner's chosen stored trials, padded (mask false) to one width: ``[N, M, T]``."""
         parts = []
-        for k, (buf, cfg) in enumerate(zip(self.buffers, self.configs)):
-            if cfg.train_on == "best":
-                chosen = buf.best(cfg.train_trials)
-            elif cfg.train_on == "best_recent":  # the best of the trials offered in the database's window
-                chosen = buf.best(cfg.train_trials, since=buf.trials_offered - (cfg.threshold_window or 100))
-            else:
-                chosen = buf.recent(cfg.train_trials)
-            chosen = chosen.select(*LOSS_KEYS)
-            if latest is not None:
-                own = self._own(latest, k).select(*LOSS_KEYS, "gate_input", strict=False)
-                if "gate_input" in own.keys():
-                    chosen.set("gate_input", torch.full(chosen.shape, float("nan")))
-                chosen = torch.cat([chosen, own], 0)
-            parts.append(chosen)
+        for buf, cfg in zip(self.buffers, self.configs):
+            chosen = buf.best(cfg.train_trials) if cfg.train_on == "best" else buf.recent(cfg.train_trials)
+            parts.append(chosen.select(*LOSS_KEYS))
         width = max(p.shape[0] for p in parts)
         padded = []
         for p in parts:
@@ -361,8 +258,8 @@ class BatchedLearners:
             padded.append(p)
         return torch.stack(padded, 0)
 
-    def train(self, latest: TensorDictBase | None = None) -> dict:
-        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials (and its ``latest`` one).
+    def train(self) -> dict:
+        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials.
 
         Where the native kernels are built (and ``learn_tau`` is off), the
         epochs run as one native call per update: the loss of
@@ -372,7 +269,7 @@ class BatchedLearners:
         ``self.optimizer``. Otherwise the loss module and the optimizer run
         once an epoch.
         """
-        batch = self._training_batch(latest)
+        batch = self._training_batch()
         if self.native_train:
             return self._train_native(batch)
         for _ in range(self.config.epochs):
@@ -417,16 +314,7 @@ class BatchedLearners:
             buf.extend(self._own(rollout, k))
             stored[k] = buf.last_stored.reshape(stored[k].shape)
         t1 = time.perf_counter()
-        latest = None
-        if self.config.train_latest:
-            latest = rollout
-            if self.config.latest_gate == "population":
-                latest = rollout.clone(False)
-                latest.set("gate_input", self._population_gate(rollout))
-            elif self.config.latest_gate == "critic_only":  # the critic (and prediction) learn them, the actor not
-                latest = rollout.clone(False)
-                latest.set("gate_input", torch.full(rollout.shape, -1e4))
-        losses = self.train(latest)
+        losses = self.train()
         for _ in range(self.trials_per_update):  # the schedules count trials
             self.scheduler.step()
         t2 = time.perf_counter()
@@ -435,39 +323,18 @@ class BatchedLearners:
         mask = rollout.get("mask")
         returns = (reward * mask).sum(-1)
         holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
-        self.held |= holds.reshape(self.n, -1).any(-1)
         out = {
             "returns": returns, "stored": stored, "holds": holds, "rollout": rollout, "losses": losses,
             "collect_s": t1 - t0, "train_s": t2 - t1,
         }
-        if self.evaluate_every_update or self.config.keep_balance or self.config.keep_best_margin is not None:
+        if self.evaluate_every_update or self.config.keep_balance:
             t3 = time.perf_counter()
             evaluation = self.evaluate()
             balanced = self.balanced(evaluation)
-            if self.config.keep_balance or self.config.keep_best_margin is not None:
+            if self.config.keep_balance:
                 evaluation, balanced = self._keep_balance(evaluation, balanced)
             out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
         return out
-
-    def _population_gate(self, rollout: TensorDictBase) -> torch.Tensor:
-        """``latest_gate="population"``: each step's gate input from the trials of the same update.
-
-        For the K trials ``[N, K, T]`` of one network, the return still to come
-        ``G[k, t]`` (discount ``1 - dt/tau_V``, the trained reward) is compared
-        with the other trials' at the same step: ``z = (G - mean_k G) / std_k G``
-        and the gate of Eq. 13 becomes ``sigma(population_phi z)`` on these
-        trials (a Monte Carlo advantage against the policy's own average, as in
-        PI2-style path-integral updates) instead of ``sigma(phi r_hat)``.
-        """
-        mask = rollout.get("mask").to(torch.float32)
-        reward = rollout.get(("next", TRAIN_REWARD)).squeeze(-1) * mask
-        discount = (1.0 - 1.0 / self.loss.tau_value.reshape(-1)).view(-1, 1).expand(reward.shape[:-1])
-        ret = discounted_reverse_cumsum(reward, discount) * mask  # [N, K, T]
-        mean = ret.mean(1, keepdim=True)
-        std = ret.std(1, keepdim=True).clamp_min(1e-6)
-        z = (ret - mean) / std
-        phi = torch.tensor([c.population_phi for c in self.configs], dtype=z.dtype).view(-1, 1, 1)
-        return torch.where(mask > 0, phi * z, torch.full_like(z, float("nan")))
 
     @staticmethod
     def balanced(trials: TensorDictBase) -> torch.Tensor:
@@ -478,14 +345,13 @@ class BatchedLearners:
         return is_balanced(theta.squeeze(-1), trials.get("mask"), trials.get(("next", "terminated")).squeeze(-1))
 
     def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor):
-        """``keep_balance`` / ``keep_best_margin``: undo an update that made a learner's noise-free trial worse.
+        """``keep_balance``: undo an update that loses a learner's noise-free balance.
 
-        Each learner's networks are scored by their noise-free trial: a balanced
-        one above any other, then by return. With ``keep_balance``, an update
-        that loses a learner's balance is undone; with ``keep_best_margin`` m,
-        one whose score falls more than m below the learner's best. Undone means
-        its weights and Adam moments go back to its best network (kept as a
-        copy), whose noise-free trial is reported for that update.
+        Each learner keeps a copy of its best network: the latest balanced one,
+        else the best by noise-free return. An update after which a learner
+        that had balanced no longer does is undone: its weights and Adam
+        moments go back to the kept copy, whose noise-free trial is reported
+        for that update.
         """
         if self._kept is None:
             self._kept = [None] * self.n
@@ -493,17 +359,12 @@ class BatchedLearners:
         balanced = balanced.clone()
         reward = evaluation.get(("next", "reward")).squeeze(-1)
         score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * balanced.to(reward.dtype)
-        margin = self.config.keep_best_margin
         state = self.optimizer.state
         named = [(key, p) for key, p in self.params.items(True, True) if isinstance(p, torch.nn.Parameter)]
         for k in range(self.n):
             kept = self._kept[k]
             best = kept["score"] if kept is not None else -float("inf")
-            worse = kept is not None and (
-                (self.config.keep_balance and kept["balanced"] and not balanced[k])
-                or (margin is not None and float(score[k]) < best - margin)
-            )
-            if worse:
+            if kept is not None and kept["balanced"] and not balanced[k]:
                 with torch.no_grad():
                     self.params[k].update_(kept["params"])
                     for key, p in named:
@@ -512,7 +373,7 @@ class BatchedLearners:
                                 state[p][name][k].copy_(kept["moments"][(key, name)])
                 evaluation[k] = kept["trial"]
                 balanced[k] = kept["balanced"]
-            elif float(score[k]) >= best or (self.config.keep_balance and balanced[k] and margin is None):
+            elif balanced[k] or float(score[k]) >= best:
                 moments = {
                     (key, name): v[k].clone()
                     for key, p in named for name, v in state.get(p, {}).items() if torch.is_tensor(v) and v.dim()
@@ -589,7 +450,6 @@ class BatchedLearners:
             "buffers": [b.state_dict() for b in self.buffers],
             "generators": [g.get_state() for g in self.generators],
             "kept": self._kept,
-            "held": self.held.clone(),
             "seeds": self.seeds,
             "config": dataclasses.asdict(self.config),
         }
@@ -607,7 +467,6 @@ class BatchedLearners:
         for g, s in zip(self.generators, state["generators"]):
             g.set_state(s)
         self._kept = state.get("kept")
-        self.held = state.get("held", torch.zeros(self.n, dtype=torch.bool)).clone()
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Writes a checkpoint atomically (a kill during the write leaves the previous one)."""

@@ -14,19 +14,14 @@ __all__ = ["LearnerConfig", "PRESETS", "PER_LEARNER"]
 _RULES = {
     "hidden_size": ("int", 1), "context_size": ("int", 0), "tau": ("tau",), "tau_feedback": ("opt", ("float", 0, False)),
     "psi": ("float", 0, False), "learn_tau": ("bool",), "tau_value": ("float", 0, False), "phi": ("float", 0, False),
-    "gate_lambda": ("float", 0, True, 1), "gate_normalize": ("bool",), "recompute_targets": ("bool",),
-    "prediction_coeff": ("float", 0, True), "value_coeff": ("float", 0, True), "action_coeff": ("float", 0, True),
-    "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True), "sigma_decay_trials": ("int", 1), "sigma_after_hold": ("opt", ("float", 0, True)),
-    "sigma_spread": ("float", 1, True),
-    "noise_correlation": ("float", 0, False), "sde_noise": ("float", 0, True),
-    "sde_noise_end": ("opt", ("float", 0, True)), "param_noise": ("float", 0, True),
-    "param_noise_end": ("opt", ("float", 0, True)), "param_noise_scope": ("choice", ("action", "output", "all")),
+    "recompute_targets": ("bool",), "prediction_coeff": ("float", 0, True), "value_coeff": ("float", 0, True),
+    "action_coeff": ("float", 0, True), "sigma_start": ("float", 0, True), "sigma_end": ("float", 0, True),
+    "sigma_decay_trials": ("int", 1), "noise_correlation": ("float", 0, False),
     "threshold_ratio": ("float", 0, False, 1), "threshold_window": ("opt", ("int", 1)), "epochs": ("int", 1),
     "lr": ("float", 0, False), "lr_end": ("opt", ("float", 0, False)), "lr_decay_trials": ("int", 1),
-    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent", "best_recent")), "train_latest": ("bool",), "latest_gate": ("choice", ("td", "population", "critic_only")),
-    "population_phi": ("float", 0, False), "keep_balance": ("bool",), "keep_best_margin": ("opt", ("float", 0, True)),
+    "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent")), "keep_balance": ("bool",),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
-    "reward_power": ("float", 0, False), "full_observation": ("bool",), "angle_mapping": ("choice", ("linear", "wrapped")), "max_steps": ("int", 1),
+    "full_observation": ("bool",), "angle_mapping": ("choice", ("linear", "wrapped")), "max_steps": ("int", 1),
     "integrator": ("choice", ("rk4", "euler")),
 }
 
@@ -76,51 +71,50 @@ def _check(name: str, value) -> None:
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """Every knob of the swing-up learner; the paper leaves most unstated (``docs/readings.md``).
+    """The settings of one swing-up learner; the defaults are the paper's where it states them.
 
-    Network (Sec. 2.2, 3): ``hidden_size``, ``context_size``, ``tau``, ``psi``,
-    ``learn_tau``; ``tau_feedback`` gives the value and action output units
-    (the ones fed back as inputs) a time constant of their own (a deviation:
-    the paper has one tau for all output and context units). TD and actor
-    (Eqs. 5, 12, 13): ``tau_value``, ``phi``, ``recompute_targets`` and the
-    loss coefficients. Exploration: OU noise on
-    the action output with std decaying linearly from ``sigma_start`` to
-    ``sigma_end`` over ``sigma_decay_trials`` trials, in output units (``[0, 1]``
-    spans the torque range). Database (Sec. 2.4): a trial is stored if its total
-    exceeds ``threshold_ratio`` x the best total of past trials, all of them
-    (``threshold_window=None``, the paper) or the last ``threshold_window``.
-    Training (Sec. 2.3): ``epochs`` Adam steps per update at ``lr`` on the
-    ``train_trials`` stored trials chosen by ``train_on``: the ``"best"`` totals,
-    the most ``"recent"`` (all of them while there are fewer), or the
-    ``"best_recent"``: the best of those offered within the last
-    ``threshold_window`` (100 without one) trials, plus, with
-    ``train_latest`` (a deviation from the paper, which trains on the database
-    only), the trials just collected, stored or not: on them Eq. 13's gate
-    ``sigma(phi r_hat)`` grades the policy's own noisy actions. With
-    ``lr_end`` set, the learning rate decays linearly to it over
-    ``lr_decay_trials`` trials (a deviation from the paper, which states no
-    schedule: it steadies the policy once it has learnt). A terminated
-    trial gets ``r = -1`` on its last ``failure_penalty_steps`` steps (Sec. 3;
-    0 turns it off, for tasks where termination is not a failure).
-    ``reward_power`` p != 1 (a deviation from the paper) trains on ``r ** p``
-    (rewards in ``[0, 1]``, before the failure penalty): the database ranks
-    trials and the TD error learns from it, while returns, holds and every
-    reported number stay on the paper's reward. Upright (r = 1) keeps its
-    value and a pendulum hovering 25 degrees off (r = 0.91) loses more.
+    The fields fall in three groups: what the paper states (Secs. 2-4), how
+    this code reads what it leaves open (``docs/readings.md``, under the
+    section named), and what the search for a dependable learner found to
+    help (``docs/results.md``; the ``default`` preset sets them).
 
-    The search's fields (each a deviation from the paper; ``docs/results.md``
-    has what each gave): ``keep_balance`` undoes an update after which the
-    network, run noise-free, no longer balances (``keep_best_margin``: one
-    that lowers its noise-free return by more than the margin);
-    ``angle_mapping`` observes the angle ``"linear"`` (the paper's reading)
-    or ``"wrapped"``; ``noise_correlation`` is the OU noise's correlation time
-    in control steps; ``sigma_after_hold`` sets the noise once a trial has
-    held, ``sigma_spread`` spreads an update's K trials over geometrically
-    spaced stds; ``sde_noise`` (state-dependent) and ``param_noise``
-    (``param_noise_scope``: on the action unit's, the output units' or all
-    weights) replace or add to the action noise; ``latest_gate`` and
-    ``population_phi`` grade the trials just collected (``train_latest``);
-    ``gate_lambda`` and ``gate_normalize`` shape Eq. 13's gate.
+    Args (the paper's, Secs. 2-4):
+        hidden_size (int): hidden units, Eq. 6 (Sec. 3). Default 10.
+        context_size (int): context units; ``0`` is the ablation without context. Default 3.
+        tau (float or list of float): Eq. 10's time constant, or one per unit (prediction, V, U, context). Default 5.
+        learn_tau (bool): learn ``tau = dt + exp(.)``, the self-determined tau of Sec. 5. Default False.
+        threshold_ratio (float): store a trial whose total beats this times the best total (Sec. 2.4). Default 0.8.
+        max_steps (int): control steps of 50 ms per trial (Sec. 3). Default 120.
+        failure_penalty_steps (int): steps of ``r = -1`` ending an over-rotated trial (Sec. 3; 0: none). Default 5.
+        full_observation (bool): observe ``theta_dot`` too: the ablation without a hidden state. Default False.
+
+    Args (the readings, ``docs/readings.md`` under the section named):
+        psi (float): the output gain of Eq. 9 ("Output gain"). Default 10.
+        tau_value (float): Eq. 2's time constant in control steps ("Value time constant"). Default 10.
+        phi (float): the gain of Eq. 13's gate ``sigma(phi r_hat)`` ("Eq. 13 as a loss, and phi"). Default 50.
+        recompute_targets (bool): TD targets from the current values, not collection's ("TD targets"). Default True.
+        prediction_coeff (float): the weight of the prediction loss ("The theta output"). Default 1.
+        value_coeff (float): the weight of the value loss of Eq. 12. Default 1.
+        action_coeff (float): the weight of the action loss of Eq. 13. Default 3.
+        sigma_start (float): the OU noise's first std, in output units ("Exploration noise"). Default 0.2.
+        sigma_end (float): its std after ``sigma_decay_trials`` trials, linear in between. Default 0.05.
+        sigma_decay_trials (int): the trials over which the noise's std decays. Default 800.
+        noise_correlation (float): the OU noise's correlation time in control steps. Default 5.
+        threshold_window (int or None): the best of the last this many trials (``None``: all time). Default 100.
+        capacity (int): the trials a database holds, the oldest overwritten. Default 2000.
+        epochs (int): full-batch Adam steps of BPTT per update ("Optimiser, learning rate"). Default 30.
+        lr (float): Adam's learning rate. Default 1e-2.
+        lr_end (float or None): if set, the rate decays linearly to it over ``lr_decay_trials``. Default None.
+        lr_decay_trials (int): the trials of that decay. Default 1000.
+        train_trials (int): the stored trials trained on per update ("Which stored trials"). Default 10.
+        train_on (str): train on the ``"best"`` totals or the most ``"recent"`` stored trials. Default "best".
+        angle_mapping (str): ``"linear"``, (theta + 2 pi) / 4 pi, or ``"wrapped"``, theta mod 2 pi. Default "linear".
+        integrator (str): ``"rk4"``, 10 substeps per control step, or the paper's ``"euler"``. Default "rk4".
+
+    Args (the search's findings, ``docs/results.md``):
+        tau_feedback (float or None): the V and U units' own tau (with a one-value ``tau``). Default None.
+        trials_per_update (int): K trials with one network, offered in turn, then one training. Default 1.
+        keep_balance (bool): undo an update after which the network, noise-free, no longer balances. Default False.
 
     The config is frozen and checks every field (type and range) when it is
     made: ``config.replace(phi=20.0)`` (or :func:`dataclasses.replace`) makes
@@ -144,8 +138,6 @@ class LearnerConfig:
     learn_tau: bool = False
     tau_value: float = 10.0
     phi: float = 50.0
-    gate_lambda: float = 0.0
-    gate_normalize: bool = False
     recompute_targets: bool = True
     prediction_coeff: float = 1.0
     value_coeff: float = 1.0
@@ -153,14 +145,7 @@ class LearnerConfig:
     sigma_start: float = 0.2
     sigma_end: float = 0.05
     sigma_decay_trials: int = 800
-    sigma_after_hold: float | None = None
-    sigma_spread: float = 1.0
     noise_correlation: float = 5.0
-    sde_noise: float = 0.0
-    sde_noise_end: float | None = None
-    param_noise: float = 0.0
-    param_noise_end: float | None = None
-    param_noise_scope: str = "action"
     threshold_ratio: float = 0.8
     threshold_window: int | None = 100
     epochs: int = 30
@@ -169,15 +154,10 @@ class LearnerConfig:
     lr_decay_trials: int = 1000
     train_trials: int = 10
     train_on: str = "best"
-    train_latest: bool = False
-    latest_gate: str = "td"
-    population_phi: float = 3.0
     keep_balance: bool = False
-    keep_best_margin: float | None = None
     trials_per_update: int = 1
     capacity: int = 2000
     failure_penalty_steps: int = 5
-    reward_power: float = 1.0
     full_observation: bool = False
     angle_mapping: str = "linear"
     max_steps: int = 120
@@ -194,12 +174,6 @@ class LearnerConfig:
             raise ValueError(
                 f"tau_feedback goes with a one-value tau, got tau_feedback={self.tau_feedback}, tau={list(self.tau)}."
             )
-        if self.latest_gate != "td" and not self.train_latest:
-            raise ValueError(f"latest_gate={self.latest_gate!r} grades the trials just collected: it needs train_latest=True.")
-        if self.latest_gate == "population" and self.trials_per_update < 2:  # (train_latest: checked above)
-            raise ValueError("latest_gate='population' grades the trials just collected against each other: it needs "
-                             f"train_latest=True and trials_per_update > 1, got {self.train_latest}, "
-                             f"{self.trials_per_update}.")
         if self.lr_end is not None and not self.lr_end <= self.lr:
             raise ValueError(f"lr_end must lie in (0, lr={self.lr}], got {self.lr_end}.")
         if isinstance(self.tau, tuple) and self.learn_tau and min(self.tau) <= 1.0:
@@ -221,11 +195,8 @@ class LearnerConfig:
 
 
 # Settings that may differ between the learners of one batch (tau: one value or one per unit).
-PER_LEARNER = (
-    "phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
-    "train_trials", "reward_power", "param_noise", "param_noise_end", "gate_lambda", "sigma_after_hold", "sde_noise", "sde_noise_end", "sigma_spread",
-    "population_phi",
-)
+PER_LEARNER = ("phi", "tau_value", "sigma_start", "sigma_end", "sigma_decay_trials", "psi", "tau", "tau_feedback",
+               "train_trials")
 
 _PRESETS: dict[str, LearnerConfig] = {
     # Every reading as close to the paper as it allows: the all-time 80% rule,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["fused_scan_states", "native_scan", "stable_sigmoid", "discounted_reverse_cumsum"]
+__all__ = ["fused_scan_states", "native_scan", "stable_sigmoid"]
 
 
 class _FusedScan(torch.autograd.Function):
@@ -167,29 +167,4 @@ def stable_sigmoid(x: torch.Tensor) -> torch.Tensor:
     out = torch.empty_like(x)
     fn = lib.sigmoid_f64 if x.dtype == torch.float64 else lib.sigmoid_f32
     fn(x.numel(), _native.ptr(x), _native.ptr(out))
-    return out
-
-
-def discounted_reverse_cumsum(x: torch.Tensor, c: torch.Tensor | float) -> torch.Tensor:
-    """``out[..., t] = sum_l c^l x[..., t + l]`` along the last dim (no gradient); ``c`` a number or ``x.shape[:-1]``.
-
-    One loop per row in the native kernels where they are built (each row the
-    same code whatever shares the batch), else a loop over time in torch.
-    """
-    from .. import _native
-
-    x = x.detach()
-    c = torch.as_tensor(c, dtype=x.dtype).expand(x.shape[:-1]).contiguous()
-    lib = _native.library()
-    if lib is None or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
-        out = torch.empty_like(x)
-        acc = torch.zeros_like(x[..., 0])
-        for t in range(x.shape[-1] - 1, -1, -1):
-            acc = x[..., t] + c * acc
-            out[..., t] = acc
-        return out
-    x = x.contiguous()
-    out = torch.empty_like(x)
-    fn = lib.discounted_reverse_cumsum_f64 if x.dtype == torch.float64 else lib.discounted_reverse_cumsum_f32
-    fn(x.numel() // max(1, x.shape[-1]), x.shape[-1], _native.ptr(x), _native.ptr(c), _native.ptr(out))
     return out

@@ -12,7 +12,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from ..modules.cell import CTRNNCell
-from ..modules.fused import discounted_reverse_cumsum, stable_sigmoid
+from ..modules.fused import stable_sigmoid
 from .td import continuous_td_error
 
 __all__ = ["CTRNNActorCriticLoss"]
@@ -26,23 +26,6 @@ def _per_learner(value, n_ens: int, name: str) -> torch.Tensor:
     if n_ens == 0 or value.dim() != 1:
         raise ValueError(f"{name} must be a number, or one value per learner with an ensemble; got {tuple(value.shape)}.")
     return value.reshape(-1, 1, 1)
-
-
-def _sequential_sum(x: torch.Tensor, dims: int) -> torch.Tensor:
-    """The sum over the last ``dims`` dims, left to right (``cumsum``): trailing zeros (padding) change nothing."""
-    return x.reshape(*x.shape[: x.dim() - dims], -1).cumsum(-1)[..., -1]
-
-
-def _standardise(x: torch.Tensor, maskf: torch.Tensor, n_ens: int) -> torch.Tensor:
-    """``x`` with zero mean and unit std over each learner's valid steps (all steps without an ensemble)."""
-    dims = 2 if n_ens else x.dim()
-    lead = x.shape[: x.dim() - dims]
-    count = _sequential_sum(maskf, dims).clamp_min(1.0)
-    mean = _sequential_sum(x * maskf, dims) / count
-    mean = mean.reshape(*lead, *[1] * dims)
-    var = _sequential_sum(((x - mean) * maskf) ** 2, dims) / count
-    std = var.sqrt().clamp_min(1e-8).reshape(*lead, *[1] * dims)
-    return (x - mean) / std * maskf
 
 
 class CTRNNActorCriticLoss(LossModule):
@@ -86,14 +69,6 @@ class CTRNNActorCriticLoss(LossModule):
         ensemble_params: stacked parameters of ``N`` learners
             (``TensorDict.from_modules(*cells, as_module=True)``); the batch then
             has a leading learner dim.
-        gate_lambda: with ``lambda > 0``, Eq. 13's gate reads the advantage
-            ``A[t] = sum_l ((1 - dt/tau) lambda)^l r_hat[t + l]`` (the TD
-            errors still to come, as in GAE) instead of ``r_hat[t]`` alone: the
-            effect of correlated exploration noise shows over several steps.
-            Default 0 (the paper). A number or one per learner.
-        gate_normalize: standardise the gate's input per learner (zero mean,
-            unit std over its valid steps) before ``sigma(phi .)``. Default
-            ``False`` (the paper).
         fused: run BPTT through the hand-written backward (default; in the
             native kernels of :mod:`ctrnn_torchrl._native` where they are
             built, else :mod:`ctrnn_torchrl.modules.fused`) instead of autograd
@@ -128,10 +103,6 @@ class CTRNNActorCriticLoss(LossModule):
             mask: validity of each step. Defaults to ``"mask"``.
             value: the value stored at collection (used with
                 ``recompute_targets=False``). Defaults to ``"state_value"``.
-            gate_input: optional, ``[..., T]``: where present and finite, the
-                gate of Eq. 13 is ``sigma(gate_input)`` instead of
-                ``sigma(phi r_hat)`` (e.g. an advantage measured against the
-                other trials of the same policy). Defaults to ``"gate_input"``.
         """
 
         observation: NestedKey = "observation"
@@ -139,7 +110,6 @@ class CTRNNActorCriticLoss(LossModule):
         reward: NestedKey = "reward"
         mask: NestedKey = "mask"
         value: NestedKey = "state_value"
-        gate_input: NestedKey = "gate_input"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -161,8 +131,6 @@ class CTRNNActorCriticLoss(LossModule):
         value_index: int = 1,
         action_index: int = 2,
         ensemble_params: TensorDictParams | None = None,
-        gate_lambda: float | torch.Tensor = 0.0,
-        gate_normalize: bool = False,
         fused: bool = True,
     ) -> None:
         super().__init__()
@@ -182,8 +150,6 @@ class CTRNNActorCriticLoss(LossModule):
         self.register_buffer("tau_value", _per_learner(tau_value, n_ens, "tau_value"))
         if not bool(torch.all(self.tau_value > 0)):
             raise ValueError(f"tau_value must be positive, got {self.tau_value.flatten().tolist()}.")
-        self.register_buffer("gate_lambda", _per_learner(gate_lambda, n_ens, "gate_lambda"))
-        self.gate_normalize = bool(gate_normalize)
         self.dt = dt
         self.action_low, self.action_high = float(action_low), float(action_high)
         self.prediction_coeff, self.value_coeff, self.action_coeff = prediction_coeff, value_coeff, action_coeff
@@ -235,19 +201,7 @@ class CTRNNActorCriticLoss(LossModule):
         td_error = continuous_td_error(stored, reward, mask, tau_value=self.tau_value, dt=self.dt)  # Eq. 5
         value_target = stored + td_error  # Eq. 12
         u_real = (action - self.action_low) / (self.action_high - self.action_low)
-        advantage = td_error
-        if bool((self.gate_lambda > 0).any()):
-            dtype = td_error.dtype
-            discount = ((1.0 - self.dt / self.tau_value.to(dtype)) * self.gate_lambda.to(dtype)).expand_as(td_error)[..., 0]
-            advantage = discounted_reverse_cumsum(td_error, discount) * maskf
-        if self.gate_normalize:
-            advantage = _standardise(advantage, maskf, self.n_ens)
-        gate_input = self.phi * advantage
-        given = tensordict.get(keys.gate_input, None)
-        if given is not None:  # a trial's own gate input where it has one (finite), Eq. 13's elsewhere
-            given = given.reshape(gate_input.shape).to(gate_input.dtype)
-            gate_input = torch.where(torch.isfinite(given), given, gate_input)
-        gate = stable_sigmoid(gate_input)  # Eq. 13 (no gradient: the TD error is a target)
+        gate = stable_sigmoid(self.phi * td_error)  # Eq. 13 (no gradient: the TD error is a target)
         loss_value = mean(0.5 * (value - value_target) ** 2)
         loss_action = mean(0.5 * gate * (out[..., self.action_index] - u_real) ** 2)
         if self.prediction_index is None:

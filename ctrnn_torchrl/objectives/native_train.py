@@ -5,8 +5,7 @@ hundred small torch ops (about 2 ms of dispatch) around a few microseconds of
 arithmetic per trial. :func:`native_train_epochs` runs the same epochs in the
 native kernels (:mod:`ctrnn_torchrl._native`, ``train_epochs``): per learner,
 the forward scan over its trials, the TD error (Eq. 5), the value target
-(Eq. 12), the gate of Eq. 13 (with the loss's ``gate_lambda`` and
-``gate_normalize``), the gradients of the three mean losses, BPTT and Adam's
+(Eq. 12), the gate of Eq. 13, the gradients of the three mean losses, BPTT and Adam's
 update, in float32 or float64. It is the loss module's arithmetic, checked
 against it (``tests/test_fused.py``: the gradients of the loss module by
 autograd and of the kernel agree to 1e-10 in float64), and every learner is
@@ -39,7 +38,7 @@ def native_train_epochs(
 
     Args:
         loss: the loss module (its coefficients, indices, keys, ``phi``,
-            ``tau_value``, ``gate_lambda``, ``gate_normalize``, ``recompute_targets``).
+            ``tau_value``, ``recompute_targets``).
         params: the five stacked weights ``w_in, w_rec, b_hidden, w_out, b_out``
             (``[N, ...]``, contiguous; updated in place), the optimizer's parameters.
         coef: the leak coefficients of Eq. 10, ``decay, gain, offset`` (``[N, S]``).
@@ -73,18 +72,15 @@ def native_train_epochs(
     u_real = ((action - loss.action_low) / (loss.action_high - loss.action_low)).to(dtype).contiguous()
     reward = batch.get(("next", keys.reward)).squeeze(-1).to(dtype).contiguous()
     value0 = None if loss.recompute_targets else batch.get(keys.value).squeeze(-1).to(dtype).contiguous()
-    gate_in = batch.get(keys.gate_input, None)
-    if gate_in is not None:
-        gate_in = gate_in.reshape(batch.batch_size).to(dtype).contiguous()
     n, m, t = mask.shape
 
     def per(value):
         return torch.as_tensor(value, dtype=dtype).reshape(-1).expand(n)
 
-    learner = torch.stack([per(loss.phi), per(loss.tau_value), per(loss.gate_lambda)], -1).contiguous()
+    learner = torch.stack([per(loss.phi), per(loss.tau_value)], -1).contiguous()
     pred = -1 if loss.prediction_index is None else loss.prediction_index
     dims = _native.int_array([n, m, t, obs.shape[-1], cell.hidden_size, cell.state_size, len(cell._rec_idx), epochs,
-                              next_obs.shape[-1], pred, loss.value_index, loss.action_index, int(loss.gate_normalize),
+                              next_obs.shape[-1], pred, loss.value_index, loss.action_index,
                               int(loss.recompute_targets)])
     coefs = torch.tensor([loss.prediction_coeff, loss.value_coeff, loss.action_coeff, loss.dt], dtype=dtype)
     adam = torch.tensor([group["lr"], *group["betas"], group["eps"], step0], dtype=torch.float64)
@@ -96,7 +92,7 @@ def native_train_epochs(
         kernel = lib.train_epochs_lanes_f32 if suffix == "f32" and n > 1 and lanes else getattr(lib, f"train_epochs_{suffix}")
         kernel(
             _native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(coefs), _native.ptr(learner), _native.ptr(obs),
-            _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0), _native.ptr(gate_in),
+            _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0),
             _native.ptr_array([p.data for p in params] + coef),
             _native.ptr_array([state[p]["exp_avg"] for p in params]),
             _native.ptr_array([state[p]["exp_avg_sq"] for p in params]), _native.ptr(adam), _native.ptr(out),
