@@ -90,22 +90,23 @@ def _floor(cell, td):
     x = td["observation"].reshape(1, BATCH, STEPS, 1).contiguous()
     S, H, R = cell.state_size, cell.hidden_size, len(cell._rec_idx)
     params = cell_weights(cell)  # one network: [1, ...]
-    dims = _native.int_array([1, BATCH, STEPS, 1, H, S, R])
+    shape = _native.Shape(1, BATCH, STEPS, 1, H, S, R, _native.ptr(cell._rec_idx))
     u0 = torch.zeros(1, BATCH, S)
     new = torch.empty
     states, act = new(1, BATCH, STEPS, S), new(1, BATCH, STEPS, S)
     saved = [new(1, BATCH, STEPS, R), new(1, BATCH, STEPS, H), new(1, BATCH, STEPS, S), new(1, BATCH, STEPS, S)]
     g_act = torch.ones(1, BATCH, STEPS, S)
-    grads = [None, new(1, BATCH, S)] + [torch.empty_like(p) for p in params]
-    pp, gp = _native.ptr_array(params), _native.ptr_array(grads)
-    keep = (params, grads)  # the address arrays do not keep the tensors alive: the closure does
+    grads = [new(1, BATCH, S)] + [torch.empty_like(p) for p in params]
+    weights = _native.net(params)
+    forward = _native.Scan(*map(_native.ptr, (x, u0, None, None, states, act, *saved)))
+    backward = _native.Scan(*map(_native.ptr, (x, None, None, None, None, act, *saved, None, g_act, None, grads[0])),
+                            grad=_native.net(grads[1:]))
+    keep = (params, grads)  # the structs hold addresses, not the tensors: the closure keeps them alive
 
     def run():
         assert keep
-        lib.scan_forward_f32(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(x), _native.ptr(u0), None, None,
-                             pp, *map(_native.ptr, (states, act, *saved)))
-        lib.scan_backward_f32(_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(x), None, None, pp,
-                              *map(_native.ptr, (act, *saved)), None, _native.ptr(g_act), gp)
+        lib.scan_forward_f32(shape, weights, forward)
+        lib.scan_backward_f32(shape, weights, backward)
 
     return run
 

@@ -1,253 +1,131 @@
-/* Native kernels of ctrnn-torchrl: the CTRNN recurrence (Eqs. 6, 8, 10, 11) with its
- * hand-written BPTT, the pendulum of Eq. 14, and one fused rollout of network + pendulum.
+/* Native kernels of ctrnn-torchrl: the CTRNN recurrence (Eqs. 6, 8, 10, 11) and its hand-written BPTT, one
+ * update's training of the actor-critic (Eqs. 5, 12, 13) with Adam, the pendulum of Eq. 14, and one fused rollout
+ * of network and pendulum.
  *
- * Every learner e and every trial b is computed by the same code in the same order,
- * whatever else shares the batch: a learner's numbers do not depend on its batch-mates
- * (ATen's vectorised elementwise kernels compute the tail of a tensor with scalar code,
- * so torch.sigmoid of one element depends on where it lies in the tensor).
- * Built with -ffp-contract=off: no fused multiply-adds, so the float arithmetic is that
- * of the source, as in the Python reference.
+ * Each computation is written once, for L lanes side by side: a work array p holds its element i of lane l at
+ * p[i * L + l], V(p, i) below. A lane computes what it would compute alone (the compiler vectorises the loops over
+ * lanes, and no operation mixes lanes), so a learner's numbers do not depend on its batch-mates, whether it is
+ * trained alone (L = 1) or in one of the 16 lanes of a group, and a pendulum's do not depend on the 7 beside it in
+ * a rollout. (ATen's vectorised kernels compute the tail of a tensor with scalar code: torch.sigmoid of an
+ * element depends on where it lies in the tensor.) Built with -ffp-contract=off: no fused multiply-adds, so the
+ * float arithmetic is that of the source, as in the Python reference.
  *
- * This file includes itself twice to define the scan for float (_f32) and double (_f64).
+ * Python passes each kernel named structs (Shape, Net, Scan, Train, Rollout below), declared alike in
+ * ctrnn_torchrl/_native/__init__.py. A kernel that needs work memory takes it in one allocation and returns
+ * KERNEL_OK, or KERNEL_NO_MEMORY (having touched no output) when the allocation fails.
+ *
+ * The file includes itself twice, to define the network's kernels for float (_f32) and double (_f64).
  */
-#ifndef REAL
+#ifndef REAL_BITS
 #include <math.h>
 #include <stdint.h>
-#include <string.h>
 #include <stdlib.h>
+#include <string.h>
 
-#define REAL float
-#define REAL_IS_FLOAT 1
-#define FN(name) name##_f32
-#define SQRT sqrtf
-#include __FILE__
-#undef REAL
-#undef REAL_IS_FLOAT
-#undef FN
-#undef SQRT
-#define REAL double
-#define REAL_IS_FLOAT 0
-#define FN(name) name##_f64
-#define SQRT sqrt
-#include __FILE__
-#undef REAL
-#undef REAL_IS_FLOAT
-#undef FN
-#undef SQRT
+enum { KERNEL_OK = 0, KERNEL_NO_MEMORY = 1 };
 
-/* ---------------------------------------------------------------- train_epochs across learners in SIMD lanes
- * The same arithmetic as train_epochs_f32, in the same order, with LANES learners side by side: lane l of
- * group g is learner g * LANES + l. Every lane computes what the scalar code computes for its learner (the
- * compiler vectorises the loops over lanes; there is no operation across lanes), so the results are the
- * scalar path's bit for bit, and a learner's numbers still do not depend on its batch-mates. */
-#define LANES 16
-#define LOOP for (int l = 0; l < LANES; l++)
+/* The learners trained side by side in SIMD lanes (train_epochs with lanes = train_lanes). */
+#define TRAIN_LANES 16
+const int64_t train_lanes = TRAIN_LANES;
 
-__attribute__((optimize("O3"))) void train_epochs_lanes_f32(const int64_t *dims, const int64_t *rec, const float *coefs, const float *learner,
-                            const float *obs, const float *next_obs, const float *u_real, const float *reward,
-                            const uint8_t *mask, const float *value0, float **p,
-                            float **adam_m, float **adam_v, const double *adam, double *out) {
-    const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
-    const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
-    const float c_pred = coefs[0], c_value = coefs[1], c_action = coefs[2], dt = coefs[3];
-    const int64_t MT = M * T;
-    const int64_t sizes[5] = {I * H, R * H, H, H * S, S};
-    const int64_t nw = sizes[0] + sizes[1] + sizes[2] + sizes[3] + sizes[4];
-    const double lr = adam[0], b1 = adam[1], b2 = adam[2], eps = adam[3], step0 = adam[4];
-    typedef float lane_t[LANES];
-    typedef double dlane_t[LANES];
-    /* lane-major copies of one group's weights, Adam moments, leak coefficients and data */
-    lane_t *w = malloc(sizeof(lane_t) * nw), *am = malloc(sizeof(lane_t) * nw), *av = malloc(sizeof(lane_t) * nw);
-    lane_t *coef = malloc(sizeof(lane_t) * 3 * S);
-    lane_t *ob = malloc(sizeof(lane_t) * MT * I), *nob = malloc(sizeof(lane_t) * MT * (P > 0 ? P : 1));
-    lane_t *ur = malloc(sizeof(lane_t) * MT), *rw = malloc(sizeof(lane_t) * MT), *mk = malloc(sizeof(lane_t) * MT);
-    lane_t *v0 = value0 ? malloc(sizeof(lane_t) * MT) : NULL;
-    lane_t *sr = malloc(sizeof(lane_t) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(lane_t) * MT * H);
-    lane_t *sy = malloc(sizeof(lane_t) * MT * S), *sprev = malloc(sizeof(lane_t) * MT * S);
-    lane_t *act = malloc(sizeof(lane_t) * MT * S), *g_act = malloc(sizeof(lane_t) * MT * S);
-    lane_t *td = malloc(sizeof(lane_t) * MT);
-    lane_t *u = malloc(sizeof(lane_t) * S), *d = malloc(sizeof(lane_t) * H), *z = malloc(sizeof(lane_t) * S);
-    lane_t *gu = malloc(sizeof(lane_t) * S), *gy = malloc(sizeof(lane_t) * S), *gh = malloc(sizeof(lane_t) * H);
-    lane_t *gr = malloc(sizeof(lane_t) * (R > 0 ? R : 1));
-    dlane_t *acc = malloc(sizeof(dlane_t) * (nw + 3 * S));
-    lane_t *w_in = w, *w_rec = w_in + sizes[0], *b_h = w_rec + sizes[1], *w_out = b_h + sizes[2], *b_out = w_out + sizes[3];
-    lane_t *decay = coef, *gain = coef + S, *offset = coef + 2 * S;
-    for (int64_t g0 = 0; g0 < E; g0 += LANES) {
-        int live[LANES];
-        lane_t phi, kk, inv;
-        double count[LANES];
-        LOOP live[l] = g0 + l < E;
-        /* gather */
-        LOOP {
-            const int64_t e = live[l] ? g0 + l : g0;
-            int64_t off = 0;
-            for (int q = 0; q < 5; q++) {
-                for (int64_t c = 0; c < sizes[q]; c++) {
-                    w[off + c][l] = live[l] ? p[q][e * sizes[q] + c] : 0.0f;
-                    am[off + c][l] = live[l] ? adam_m[q][e * sizes[q] + c] : 0.0f;
-                    av[off + c][l] = live[l] ? adam_v[q][e * sizes[q] + c] : 0.0f;
-                }
-                off += sizes[q];
-            }
-            for (int q = 0; q < 3; q++)
-                for (int64_t s = 0; s < S; s++) coef[q * S + s][l] = p[5 + q][e * S + s];
-            phi[l] = learner[e * 2];
-            kk[l] = dt / learner[e * 2 + 1];
-            count[l] = 0.0;
-            for (int64_t i = 0; i < MT; i++) {
-                const int on = live[l] && mask[e * MT + i];
-                mk[i][l] = on ? 1.0f : 0.0f;
-                if (on) count[l] += 1.0;
-                for (int64_t c = 0; c < I; c++) ob[i * I + c][l] = obs[(e * MT + i) * I + c];
-                for (int64_t c = 0; c < P; c++) nob[i * P + c][l] = next_obs[(e * MT + i) * P + c];
-                ur[i][l] = u_real[e * MT + i];
-                rw[i][l] = reward[e * MT + i];
-                if (v0) v0[i][l] = value0[e * MT + i];
-            }
-            inv[l] = (float)(1.0 / (count[l] > 1.0 ? count[l] : 1.0));
-        }
-        for (int64_t ep = 0; ep < epochs; ep++) {
-            /* forward (Eqs. 6, 8, 10, 11), from the reset state */
-            for (int64_t b = 0; b < M; b++) {
-                for (int64_t s = 0; s < S; s++) LOOP u[s][l] = 0.0f;
-                for (int64_t t = 0; t < T; t++) {
-                    const int64_t i = b * T + t;
-                    lane_t *r = sr + i * R, *h = sh + i * H, *y = sy + i * S, *pv = sprev + i * S, *x = ob + i * I;
-                    for (int64_t s = 0; s < S; s++) LOOP pv[s][l] = u[s][l];
-                    for (int64_t q = 0; q < R; q++) LOOP r[q][l] = sig_f32(u[rec[q]][l]);
-                    for (int64_t j = 0; j < H; j++) LOOP d[j][l] = b_h[j][l];
-                    for (int64_t c = 0; c < I; c++)
-                        for (int64_t j = 0; j < H; j++) LOOP d[j][l] = d[j][l] + x[c][l] * w_in[c * H + j][l];
-                    for (int64_t q = 0; q < R; q++)
-                        for (int64_t j = 0; j < H; j++) LOOP d[j][l] = d[j][l] + r[q][l] * w_rec[q * H + j][l];
-                    for (int64_t j = 0; j < H; j++) LOOP h[j][l] = sig_f32(d[j][l]);
-                    for (int64_t s = 0; s < S; s++) LOOP z[s][l] = b_out[s][l];
-                    for (int64_t j = 0; j < H; j++)
-                        for (int64_t s = 0; s < S; s++) LOOP z[s][l] = z[s][l] + h[j][l] * w_out[j * S + s][l];
-                    for (int64_t s = 0; s < S; s++) LOOP y[s][l] = sig_f32(z[s][l]);
-                    for (int64_t s = 0; s < S; s++)
-                        LOOP u[s][l] = (offset[s][l] + decay[s][l] * u[s][l]) + gain[s][l] * y[s][l];
-                    for (int64_t s = 0; s < S; s++) LOOP act[i * S + s][l] = sig_f32(u[s][l]);
-                }
-            }
-            /* Eq. 5 */
-            for (int64_t i = 0; i < MT; i++) {
-                const int last = (i % T) == T - 1;
-                LOOP {
-                    const float m = mk[i][l];
-                    const float v = (v0 ? v0[i][l] : act[i * S + vi][l]) * m;
-                    const float vn = last ? 0.0f : (v0 ? v0[i + 1][l] : act[(i + 1) * S + vi][l]) * mk[i + 1][l];
-                    td[i][l] = ((1.0f - kk[l]) * vn + kk[l] * rw[i][l] * m - v) * m;
-                }
-            }
-            /* the gradients of the three mean losses (Eqs. 12-13) w.r.t. the activations */
-            double l_pred[LANES], l_val[LANES], l_act[LANES], td_sum[LANES], vmax[LANES];
-            LOOP { l_pred[l] = l_val[l] = l_act[l] = td_sum[l] = 0; vmax[l] = -INFINITY; }
-            for (int64_t i = 0; i < MT; i++) {
-                for (int64_t s = 0; s < S; s++) LOOP g_act[i * S + s][l] = 0.0f;
-                LOOP {
-                    if (mk[i][l] == 0.0f) continue;
-                    const float v = act[i * S + vi][l];
-                    const float stored = v0 ? v0[i][l] : v;
-                    const float dv = v - (stored + td[i][l]);
-                    const float gx = phi[l] * td[i][l];
-                    const float gate = 1.0f / (1.0f + exp_f32(-gx));
-                    const float du = act[i * S + ai][l] - ur[i][l];
-                    l_val[l] += 0.5 * (double)dv * (double)dv;
-                    l_act[l] += 0.5 * (double)gate * (double)du * (double)du;
-                    g_act[i * S + vi][l] += c_value * dv * inv[l];
-                    g_act[i * S + ai][l] += c_action * gate * du * inv[l];
-                    if (pi >= 0) {
-                        for (int64_t q = 0; q < P; q++) {
-                            const float dp = act[i * S + pi + q][l] - nob[i * P + q][l];
-                            l_pred[l] += 0.5 * (double)dp * (double)dp;
-                            g_act[i * S + pi + q][l] += c_pred * dp * inv[l];
-                        }
-                    }
-                    td_sum[l] += td[i][l];
-                    if (v > vmax[l]) vmax[l] = v;
-                }
-            }
-            if (ep == epochs - 1) {
-                LOOP {
-                    if (!live[l]) continue;
-                    const int64_t e = g0 + l;
-                    const double n = count[l] > 1.0 ? count[l] : 1.0;
-                    out[e * 6 + 0] = l_pred[l] / n; out[e * 6 + 1] = l_val[l] / n; out[e * 6 + 2] = l_act[l] / n;
-                    out[e * 6 + 3] = td_sum[l]; out[e * 6 + 4] = count[l]; out[e * 6 + 5] = vmax[l];
-                }
-            }
-            /* BPTT, each trial from its last step; the weight gradients summed over trials, then time, in double */
-            for (int64_t c = 0; c < nw + 3 * S; c++) LOOP acc[c][l] = 0.0;
-            dlane_t *a_w_in = acc, *a_w_rec = a_w_in + sizes[0], *a_b_h = a_w_rec + sizes[1], *a_w_out = a_b_h + sizes[2];
-            dlane_t *a_b_out = a_w_out + sizes[3];
-            for (int64_t b = 0; b < M; b++) {
-                for (int64_t s = 0; s < S; s++) LOOP gu[s][l] = 0.0f;
-                for (int64_t t = T - 1; t >= 0; t--) {
-                    const int64_t i = b * T + t;
-                    lane_t *r = sr + i * R, *h = sh + i * H, *y = sy + i * S, *x = ob + i * I;
-                    for (int64_t s = 0; s < S; s++) LOOP {
-                        const float a = act[i * S + s][l];
-                        gu[s][l] = gu[s][l] + g_act[i * S + s][l] * (a * (1.0f - a));
-                    }
-                    for (int64_t s = 0; s < S; s++) LOOP gy[s][l] = gu[s][l] * (gain[s][l] * (y[s][l] * (1.0f - y[s][l])));
-                    for (int64_t j = 0; j < H; j++) LOOP gh[j][l] = 0.0f;
-                    for (int64_t s = 0; s < S; s++)
-                        for (int64_t j = 0; j < H; j++) LOOP gh[j][l] = gh[j][l] + gy[s][l] * w_out[j * S + s][l];
-                    for (int64_t j = 0; j < H; j++) LOOP gh[j][l] = gh[j][l] * (h[j][l] * (1.0f - h[j][l]));
-                    /* (the leak coefficients are not trained here: their gradients are not needed) */
-                    for (int64_t s = 0; s < S; s++) LOOP a_b_out[s][l] += (double)gy[s][l];
-                    for (int64_t j = 0; j < H; j++) {
-                        for (int64_t s = 0; s < S; s++) LOOP a_w_out[j * S + s][l] += (double)h[j][l] * (double)gy[s][l];
-                        LOOP a_b_h[j][l] += (double)gh[j][l];
-                    }
-                    for (int64_t q = 0; q < R; q++)
-                        for (int64_t j = 0; j < H; j++) LOOP a_w_rec[q * H + j][l] += (double)r[q][l] * (double)gh[j][l];
-                    for (int64_t c = 0; c < I; c++)
-                        for (int64_t j = 0; j < H; j++) LOOP a_w_in[c * H + j][l] += (double)x[c][l] * (double)gh[j][l];
-                    for (int64_t s = 0; s < S; s++) LOOP gu[s][l] = gu[s][l] * decay[s][l];
-                    for (int64_t q = 0; q < R; q++) LOOP gr[q][l] = 0.0f;
-                    for (int64_t j = 0; j < H; j++)
-                        for (int64_t q = 0; q < R; q++) LOOP gr[q][l] = gr[q][l] + gh[j][l] * w_rec[q * H + j][l];
-                    for (int64_t q = 0; q < R; q++) LOOP {
-                        gu[rec[q]][l] = gu[rec[q]][l] + gr[q][l] * (r[q][l] * (1.0f - r[q][l]));
-                    }
-                }
-            }
-            /* Adam */
-            const double step = step0 + (double)ep + 1.0;
-            const double bc1 = 1.0 - pow(b1, step), bc2s = sqrt(1.0 - pow(b2, step));
-            const float step_size = (float)(lr / bc1), rb2s = (float)bc2s, reps = (float)eps;
-            const float omb1 = (float)(1.0 - b1), rb2 = (float)b2, omb2 = (float)(1.0 - b2);
-            for (int64_t c = 0; c < nw; c++) LOOP {
-                const float gq = (float)acc[c][l];
-                am[c][l] = am[c][l] + omb1 * (gq - am[c][l]);
-                av[c][l] = av[c][l] * rb2 + omb2 * (gq * gq);
-                const float denom = sqrtf(av[c][l]) / rb2s + reps;
-                w[c][l] = w[c][l] - step_size * (am[c][l] / denom);
-            }
-        }
-        /* scatter */
-        LOOP {
-            if (!live[l]) continue;
-            const int64_t e = g0 + l;
-            int64_t off = 0;
-            for (int q = 0; q < 5; q++) {
-                for (int64_t c = 0; c < sizes[q]; c++) {
-                    p[q][e * sizes[q] + c] = w[off + c][l];
-                    adam_m[q][e * sizes[q] + c] = am[off + c][l];
-                    adam_v[q][e * sizes[q] + c] = av[off + c][l];
-                }
-                off += sizes[q];
-            }
-        }
-    }
-    free(w); free(am); free(av); free(coef); free(ob); free(nob); free(ur); free(rw); free(mk); free(v0);
-    free(sr); free(sh); free(sy); free(sprev); free(act); free(g_act); free(td);
-    free(u); free(d); free(z); free(gu); free(gy); free(gh); free(gr); free(acc);
+/* The networks' sizes: E networks, B sequences (trials, pendulums) of T steps each. */
+typedef struct {
+    int64_t learners, trials, steps;
+    int64_t inputs, hidden, units, recurrent; /* I, H, S (the output units, then the context units), R */
+    const int64_t *rec;                       /* [R]: the units whose activations are the recurrent inputs */
+} Shape;
+
+/* The networks' parameters, [E, ...] each (float or double): Eqs. 6 and 8, and Eq. 10 as
+ * u <- offset + decay u + gain y. */
+typedef struct {
+    void *w_in, *w_rec, *b_hidden, *w_out, *b_out, *decay, *gain, *offset;
+} Net;
+
+/* scan_forward and scan_backward; every array [E, B, T, ...] but u0 and g_u0 [E, B, S]. */
+typedef struct {
+    const void *x, *u0;                              /* the inputs [.., I], the state entering the first step */
+    const uint8_t *reset, *active;                   /* or NULL: the state zeroed before a step; [E, B]: 0 skips */
+    void *states, *act;                              /* u(t+1) and sigmoid(u(t+1)) [.., S] */
+    void *saved_r, *saved_h, *saved_y, *saved_prev;  /* each step's recurrent inputs, hidden, y, entering state */
+    const void *g_states, *g_act;                    /* the upstream gradients, either may be NULL */
+    void *g_x, *g_u0;                                /* g_x may be NULL */
+    Net grad;                                        /* the parameters' gradients */
+} Scan;
+
+/* train_epochs: `epochs` steps of Adam on CTRNNActorCriticLoss for each learner, on its trials [E, M, T, ...]. */
+typedef struct {
+    int64_t epochs, predicted;                           /* P entries of the observation predicted */
+    int64_t prediction_unit, value_unit, action_unit;    /* prediction_unit -1: no prediction loss */
+    double prediction_coeff, value_coeff, action_coeff, dt;
+    const void *phi, *tau_value;                         /* [E] */
+    const void *obs, *next_obs, *u_real, *reward, *value0; /* [.., I], [.., P], [..] x 3; value0 NULL: recomputed */
+    const uint8_t *mask;
+    Net moment1, moment2;                                /* Adam's moments of the five weights, updated in place */
+    double lr, beta1, beta2, eps, step0;
+    double *out; /* [E, 6]: the last epoch's three losses (before their coefficients), sum r_hat, steps, max V */
+} Train;
+
+/* rollout: the network (float) driving the pendulum of Eq. 14 for T control steps; every output [E, B, T, ...]. */
+typedef struct {
+    int64_t value_unit, action_unit, noise_steps, max_steps, substeps, integrator, mapping;
+    double gravity, damping, h, inertia, max_torque, velocity_scale, action_low, action_high, over_rotation;
+    const float *noise;                        /* [E, B, noise_steps] in action units, read at the step count */
+    float *obs, *theta, *theta_dot, *state, *episode_reward, *act;
+    float *next_state, *action, *next_obs, *next_theta, *next_theta_dot, *reward, *next_episode_reward;
+    int64_t *step_count, *next_step_count;
+    uint8_t *is_init, *terminated, *truncated;
+} Rollout;
+
+/* The eight parameter arrays of a network, in the order of Net: the five weights, then the leak. */
+enum { N_PARAMS = 8, N_WEIGHTS = 5 };
+
+static void param_sizes(const Shape *n, int64_t size[N_PARAMS]) {
+    const int64_t I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
+    const int64_t sizes[N_PARAMS] = {I * H, R * H, H, H * S, S, S, S, S};
+    memcpy(size, sizes, sizeof sizes);
 }
-#undef LOOP
 
+static int64_t param_count(const Shape *n) {
+    int64_t size[N_PARAMS], total = 0;
+    param_sizes(n, size);
+    for (int q = 0; q < N_PARAMS; q++) total += size[q];
+    return total;
+}
+
+/* A kernel's work memory: one allocation cut into 64-byte aligned pieces. The code that cuts it runs twice,
+ * first on an empty arena (base NULL, every piece NULL) that only counts, then on the allocated one. */
+typedef struct {
+    char *base;
+    size_t used;
+} Arena;
+
+static void *take(Arena *a, int64_t count, size_t size) {
+    void *p = a->base ? a->base + a->used : NULL;
+    a->used += ((size_t)(count > 0 ? count : 0) * size + 63) & ~(size_t)63;
+    return p;
+}
+
+static int open_arena(Arena *a) {
+    a->base = aligned_alloc(64, a->used > 0 ? a->used : 64);
+    a->used = 0;
+    return a->base ? KERNEL_OK : KERNEL_NO_MEMORY;
+}
+
+/* count elements from lane src_lane of src (src_L lanes) to lane dst_lane of dst (dst_L lanes). */
+#define COPY_LANE(count, dst, dst_L, dst_lane, src, src_L, src_lane) \
+    for (int64_t c_ = 0; c_ < (count); c_++) (dst)[c_ * (dst_L) + (dst_lane)] = (src)[c_ * (src_L) + (src_lane)]
+
+/* element i of lane l of a lane-major array; a loop over the L lanes */
+#define V(p, i) ((p)[(int64_t)(i) * L + l])
+#define LANES for (int l = 0; l < L; l++)
+#define INLINE static inline __attribute__((always_inline))
+
+#define REAL_BITS 32
+#include __FILE__
+#undef REAL_BITS
+#define REAL_BITS 64
+#include __FILE__
+#undef REAL_BITS
 
 /* ---------------------------------------------------------------- pendulum (Eq. 14) */
 
@@ -324,153 +202,125 @@ static inline float observe_angle(float theta, int64_t mapping) {
     return o < 0.0f ? 0.0f : (o > 1.0f ? 1.0f : o);
 }
 
-/* dims: E, B, T, I, H, S, R, value_idx, action_idx, noise_len, max_steps, substeps, integrator, mapping, full_obs
- * envp: a, b, h, inertia, max_torque, velocity_scale, action_low, action_high, over_rotation
- * params: w_in [E,I,H], w_rec [E,R,H], b_h [E,H], w_out [E,H,S], b_out [E,S], decay, gain, offset [E,S]
- * noise [E,B,noise_len] (action units). outs, all [E,B,T,...]:
- *  0 obs [I] f32, 1 theta f32, 2 theta_dot f32, 3 state [S] f32, 4 is_init u8, 5 step_count i64,
- *  6 episode_reward f32, 7 act [S] f32, 8 next state [S] f32, 9 action f32, 10 next obs [I] f32,
- *  11 next theta f32, 12 next theta_dot f32, 13 reward f32, 14 next episode_reward f32,
- *  15 next step_count i64, 16 terminated u8, 17 truncated u8
- * The B pendulums of a learner run RL at a time side by side (lanes; the network's weights shared), each
- * lane computing what one pendulum alone would. */
-#define RL 8
-#define RLOOP for (int l = 0; l < RL; l++)
-__attribute__((optimize("O3"))) void rollout(const int64_t *dims, const int64_t *rec, const double *envp,
-                                             const float **params, const float *noise, void **outs) {
-    const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
-    const int64_t ai = dims[8], NL = dims[9], max_steps = dims[10], nsub = dims[11];
-    const int64_t integrator = dims[12], mapping = dims[13]; /* dims[14]: full_obs (I == 2) */
-    const double a = envp[0], bcoef = envp[1], h = envp[2], inertia = envp[3], max_torque = envp[4];
-    const float vscale = (float)envp[5], low = (float)envp[6], high = (float)envp[7];
-    const double limit = envp[8];
+/* The observation of pendulum lane l: the angle, and (I = 2) the speed scaled into [0, 1]. */
+static inline void observe(float *obs, int L, int l, double theta, double omega, int64_t mapping, float vscale) {
+    V(obs, 0) = observe_angle((float)theta, mapping);
+    const float v = 0.5f + (float)omega * vscale;
+    V(obs, 1) = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
+}
+
+/* One rollout of each learner's network (float) on its B pendulums, as env.rollout(T, policy,
+ * break_when_any_done=False) of make_swingup_env: the head U = low + (high - low) O_U plus the noise, clamped;
+ * Eq. 14 over the control step; the reward of Sec. 3; a pendulum over-rotated or timed out is reset and runs on.
+ * The B pendulums of a learner run L at a time side by side, its network's weights shared by the lanes. */
+#define ROLLOUT_LANES 8
+int rollout(const Shape *n, const Net *net, const Rollout *arg) {
+    enum { L = ROLLOUT_LANES };
+    const Rollout ro = *arg; /* a copy, which the stores through its pointers cannot change */
+    const int64_t E = n->learners, B = n->trials, T = n->steps, I = n->inputs, H = n->hidden, S = n->units;
+    const int64_t R = n->recurrent, NL = ro.noise_steps;
+    const float vscale = (float)ro.velocity_scale, low = (float)ro.action_low, high = (float)ro.action_high;
     const float span = high - low;
-    float *o_obs = outs[0], *o_th = outs[1], *o_thd = outs[2], *o_state = outs[3];
-    uint8_t *o_init = outs[4];
-    int64_t *o_step = outs[5];
-    float *o_er = outs[6], *o_act = outs[7], *o_nstate = outs[8], *o_action = outs[9], *o_nobs = outs[10];
-    float *o_nth = outs[11], *o_nthd = outs[12], *o_rew = outs[13], *o_ner = outs[14];
-    int64_t *o_nstep = outs[15];
-    uint8_t *o_term = outs[16], *o_trunc = outs[17];
-    typedef float fl[RL];
-    fl *u = malloc(sizeof(fl) * S), *r = malloc(sizeof(fl) * (R > 0 ? R : 1)), *hid = malloc(sizeof(fl) * H);
-    fl *d = malloc(sizeof(fl) * H), *z = malloc(sizeof(fl) * S), *y = malloc(sizeof(fl) * S);
-    fl *obs = malloc(sizeof(fl) * 2), *act = malloc(sizeof(fl) * S);
+    Arena arena = {0};
+    float *u, *r, *hid, *d, *z, *y, *obs, *act;
+    for (int pass = 0; pass < 2; pass++) {
+        if (pass == 1 && open_arena(&arena) != KERNEL_OK) return KERNEL_NO_MEMORY;
+        u = take(&arena, S * L, sizeof(float)), r = take(&arena, R * L, sizeof(float));
+        hid = take(&arena, H * L, sizeof(float)), d = take(&arena, H * L, sizeof(float));
+        z = take(&arena, S * L, sizeof(float)), y = take(&arena, S * L, sizeof(float));
+        obs = take(&arena, 2 * L, sizeof(float)), act = take(&arena, S * L, sizeof(float));
+    }
     for (int64_t e = 0; e < E; e++) {
-        const float *w_in = params[0] + e * I * H, *w_rec = params[1] + e * R * H, *b_h = params[2] + e * H;
-        const float *w_out = params[3] + e * H * S, *b_out = params[4] + e * S;
-        const float *decay = params[5] + e * S, *gain = params[6] + e * S, *offset = params[7] + e * S;
-        for (int64_t b0 = 0; b0 < B; b0 += RL) {
-            int live[RL];
-            int64_t tb[RL], step[RL];
-            double theta[RL], omega[RL];
-            float ep_reward[RL], action[RL], reward[RL];
-            int init[RL], term[RL], trunc[RL];
-            RLOOP {
+        const Weights_f32 w = weights_of_f32(net, n, e); /* one network for all lanes */
+        for (int64_t b0 = 0; b0 < B; b0 += L) {
+            int live[L], init[L], term[L], trunc[L];
+            int64_t tb[L], step[L];
+            double theta[L], omega[L];
+            float ep_reward[L], action[L], reward[L];
+            LANES {
                 live[l] = b0 + l < B;
                 tb[l] = e * B + (live[l] ? b0 + l : b0);
                 theta[l] = omega[l] = 0.0;
                 step[l] = 0;
                 init[l] = 1;
                 ep_reward[l] = 0.0f;
+                observe(obs, L, l, theta[l], omega[l], ro.mapping, vscale);
             }
-            for (int64_t k = 0; k < S; k++) RLOOP u[k][l] = 0.0f;
-            RLOOP {
-                obs[0][l] = observe_angle((float)theta[l], mapping);
-                float v = 0.5f + (float)omega[l] * vscale;
-                obs[1][l] = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
-            }
+            for (int64_t k = 0; k < S; k++) LANES V(u, k) = 0.0f;
             for (int64_t t = 0; t < T; t++) {
-                for (int64_t k = 0; k < S; k++) RLOOP u[k][l] = init[l] ? 0.0f : u[k][l];
-                for (int l = 0; l < RL; l++) {
+                for (int64_t k = 0; k < S; k++) LANES V(u, k) = init[l] ? 0.0f : V(u, k);
+                for (int l = 0; l < L; l++) {
                     if (!live[l]) continue;
                     const int64_t i = tb[l] * T + t;
-                    for (int64_t k = 0; k < I; k++) o_obs[i * I + k] = obs[k][l];
-                    o_th[i] = (float)theta[l];
-                    o_thd[i] = (float)omega[l];
-                    for (int64_t k = 0; k < S; k++) o_state[i * S + k] = u[k][l];
-                    o_init[i] = (uint8_t)init[l];
-                    o_step[i] = step[l];
-                    o_er[i] = ep_reward[l];
+                    for (int64_t k = 0; k < I; k++) ro.obs[i * I + k] = V(obs, k);
+                    ro.theta[i] = (float)theta[l];
+                    ro.theta_dot[i] = (float)omega[l];
+                    for (int64_t k = 0; k < S; k++) ro.state[i * S + k] = V(u, k);
+                    ro.is_init[i] = (uint8_t)init[l];
+                    ro.step_count[i] = step[l];
+                    ro.episode_reward[i] = ep_reward[l];
                 }
-                /* the network's step (step_f32's arithmetic, per lane) */
-                for (int64_t q = 0; q < R; q++) RLOOP r[q][l] = sig_f32(u[rec[q]][l]);
-                for (int64_t j = 0; j < H; j++) RLOOP d[j][l] = b_h[j];
-                for (int64_t c = 0; c < I; c++)
-                    for (int64_t j = 0; j < H; j++) RLOOP d[j][l] = d[j][l] + obs[c][l] * w_in[c * H + j];
-                for (int64_t q = 0; q < R; q++)
-                    for (int64_t j = 0; j < H; j++) RLOOP d[j][l] = d[j][l] + r[q][l] * w_rec[q * H + j];
-                for (int64_t j = 0; j < H; j++) RLOOP hid[j][l] = sig_f32(d[j][l]);
-                for (int64_t k = 0; k < S; k++) RLOOP z[k][l] = b_out[k];
-                for (int64_t j = 0; j < H; j++)
-                    for (int64_t k = 0; k < S; k++) RLOOP z[k][l] = z[k][l] + hid[j][l] * w_out[j * S + k];
-                for (int64_t k = 0; k < S; k++) RLOOP y[k][l] = sig_f32(z[k][l]);
-                for (int64_t k = 0; k < S; k++) RLOOP u[k][l] = (offset[k] + decay[k] * u[k][l]) + gain[k] * y[k][l];
-                for (int64_t k = 0; k < S; k++) RLOOP act[k][l] = sig_f32(u[k][l]);
-                /* the head, the exploration noise, the pendulum (Eq. 14), the reward (Sec. 3) */
-                RLOOP {
-                    float av = low + span * act[ai][l];
-                    const int64_t st = step[l] < NL ? step[l] : NL - 1;
-                    av = av + noise[tb[l] * NL + st];
-                    action[l] = av;
-                }
-                RLOOP {
-                    float av = action[l];
+                step_f32(L, 1, n, &w, obs, u, r, hid, y, d, z);
+                for (int64_t k = 0; k < S; k++) LANES V(act, k) = sig_f32(V(u, k));
+                LANES {
+                    const int64_t at = step[l] < NL ? step[l] : NL - 1;
+                    float av = low + span * V(act, ro.action_unit);
+                    av = av + ro.noise[tb[l] * NL + at];
                     av = av < low ? low : (av > high ? high : av);
                     action[l] = av;
                     double torque = (double)av;
-                    torque = torque > -max_torque ? torque : -max_torque;
-                    torque = torque < max_torque ? torque : max_torque;
-                    advance_one(&theta[l], &omega[l], torque / inertia, a, bcoef, h, nsub, integrator);
-                    term[l] = fabs(theta[l]) > limit;
+                    torque = torque > -ro.max_torque ? torque : -ro.max_torque;
+                    torque = torque < ro.max_torque ? torque : ro.max_torque;
+                    advance_one(&theta[l], &omega[l], torque / ro.inertia, ro.gravity, ro.damping, ro.h,
+                                ro.substeps, ro.integrator);
+                    term[l] = fabs(theta[l]) > ro.over_rotation;
                     const double c = (1.0 - cos_d(theta[l])) / 2.0;
                     reward[l] = term[l] ? -1.0f : (float)(c * c);
                     step[l] += 1;
                     ep_reward[l] = ep_reward[l] + reward[l];
-                    trunc[l] = step[l] >= max_steps;
-                    obs[0][l] = observe_angle((float)theta[l], mapping);
-                    float v = 0.5f + (float)omega[l] * vscale;
-                    obs[1][l] = v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v);
+                    trunc[l] = step[l] >= ro.max_steps;
+                    observe(obs, L, l, theta[l], omega[l], ro.mapping, vscale);
                 }
-                for (int l = 0; l < RL; l++) {
+                for (int l = 0; l < L; l++) {
                     if (!live[l]) continue;
                     const int64_t i = tb[l] * T + t;
                     for (int64_t k = 0; k < S; k++) {
-                        o_nstate[i * S + k] = u[k][l];
-                        o_act[i * S + k] = act[k][l];
+                        ro.next_state[i * S + k] = V(u, k);
+                        ro.act[i * S + k] = V(act, k);
                     }
-                    o_action[i] = action[l];
-                    for (int64_t k = 0; k < I; k++) o_nobs[i * I + k] = obs[k][l];
-                    o_nth[i] = (float)theta[l];
-                    o_nthd[i] = (float)omega[l];
-                    o_rew[i] = reward[l];
-                    o_ner[i] = ep_reward[l];
-                    o_nstep[i] = step[l];
-                    o_term[i] = (uint8_t)term[l];
-                    o_trunc[i] = (uint8_t)trunc[l];
+                    ro.action[i] = action[l];
+                    for (int64_t k = 0; k < I; k++) ro.next_obs[i * I + k] = V(obs, k);
+                    ro.next_theta[i] = (float)theta[l];
+                    ro.next_theta_dot[i] = (float)omega[l];
+                    ro.reward[i] = reward[l];
+                    ro.next_episode_reward[i] = ep_reward[l];
+                    ro.next_step_count[i] = step[l];
+                    ro.terminated[i] = (uint8_t)term[l];
+                    ro.truncated[i] = (uint8_t)trunc[l];
                 }
-                RLOOP {
+                LANES {
                     init[l] = 0;
                     if (term[l] || trunc[l]) { /* the rollout resets this pendulum and goes on */
                         theta[l] = omega[l] = 0.0;
                         step[l] = 0;
                         ep_reward[l] = 0.0f;
                         init[l] = 1;
-                        obs[0][l] = observe_angle(0.0f, mapping);
-                        float v = 0.5f;
-                        obs[1][l] = v;
+                        observe(obs, L, l, 0.0, 0.0, ro.mapping, vscale);
                     }
                 }
             }
         }
     }
-    free(u); free(r); free(hid); free(d); free(z); free(y); free(obs); free(act);
+    free(arena.base);
+    return KERNEL_OK;
 }
-#undef RLOOP
 
-#else /* ------------------------------------------------ the scan, for REAL = float, double */
+#else /* ------------------------------------------------ the network, for REAL = float (_f32), double (_f64) */
 
-#if REAL_IS_FLOAT
+#if REAL_BITS == 32
+#define REAL float
+#define FN(name) name##_f32
+#define SQRT sqrtf
 /* exp for float by Cody-Waite reduction and Cephes' polynomial (within ~1 ulp of expf), written in plain
  * arithmetic so that the compiler can vectorise the loops that call it: a vector lane computes exactly what
  * the scalar code does. */
@@ -489,166 +339,409 @@ static inline float FN(exp)(float x) {
     return y * scale;
 }
 #else
+#define REAL double
+#define FN(name) name##_f64
+#define SQRT sqrt
 static inline double FN(exp)(double x) { return exp(x); }
 #endif
 
 static inline REAL FN(sig)(REAL x) { return (REAL)1 / ((REAL)1 + FN(exp)(-x)); }
 
-/* One step of Eqs. 6, 8, 10 for one trial: u <- offset + decay u + gain y. Saves r, h, y.
- * The loops run over the outputs innermost (each output's sum in the order of its inputs). */
-static inline void FN(step)(int64_t I, int64_t H, int64_t S, int64_t R, const int64_t *rec, const REAL *x, REAL *u,
-                            const REAL *w_in, const REAL *w_rec, const REAL *b_h, const REAL *w_out,
-                            const REAL *b_out, const REAL *decay, const REAL *gain, const REAL *offset,
-                            REAL *r, REAL *h, REAL *y) {
-    REAL d[H > 0 ? H : 1], z[S > 0 ? S : 1];
-    for (int64_t k = 0; k < R; k++) r[k] = u[rec[k]];
-    for (int64_t k = 0; k < R; k++) r[k] = FN(sig)(r[k]);
-    for (int64_t j = 0; j < H; j++) d[j] = b_h[j];
-    for (int64_t i = 0; i < I; i++)
-        for (int64_t j = 0; j < H; j++) d[j] = d[j] + x[i] * w_in[i * H + j];
+/* A network's parameters (Net's eight arrays) in L lanes, and their gradients, summed in double. */
+typedef union {
+    struct { REAL *w_in, *w_rec, *b_h, *w_out, *b_out, *decay, *gain, *offset; };
+    REAL *p[N_PARAMS];
+} FN(Weights);
+
+typedef union {
+    struct { double *w_in, *w_rec, *b_h, *w_out, *b_out, *decay, *gain, *offset; };
+    double *p[N_PARAMS];
+} FN(Grads);
+
+/* The parameters one after the other from base, in L lanes (the five weights contiguous, for Adam). */
+static FN(Weights) FN(lay_out)(REAL *base, const Shape *n, int L) {
+    int64_t size[N_PARAMS], at = 0;
+    param_sizes(n, size);
+    FN(Weights) w;
+    for (int q = 0; q < N_PARAMS; q++, at += size[q - 1] * L) w.p[q] = base ? base + at : NULL;
+    return w;
+}
+
+static FN(Grads) FN(lay_out_grads)(double *base, const Shape *n, int L) {
+    int64_t size[N_PARAMS], at = 0;
+    param_sizes(n, size);
+    FN(Grads) g;
+    for (int q = 0; q < N_PARAMS; q++, at += size[q - 1] * L) g.p[q] = base ? base + at : NULL;
+    return g;
+}
+
+/* Learner e's parameters in the [E, ...] arrays of net (its one lane; NULL arrays stay NULL). */
+static FN(Weights) FN(weights_of)(const Net *net, const Shape *n, int64_t e) {
+    void *const arrays[N_PARAMS] = {net->w_in, net->w_rec, net->b_hidden, net->w_out, net->b_out,
+                                    net->decay, net->gain, net->offset};
+    int64_t size[N_PARAMS];
+    param_sizes(n, size);
+    FN(Weights) w;
+    for (int q = 0; q < N_PARAMS; q++) w.p[q] = arrays[q] ? (REAL *)arrays[q] + e * size[q] : NULL;
+    return w;
+}
+
+/* One step of Eqs. 6, 8 and 10 in L lanes: the recurrent inputs r = sigmoid(u[rec]), the hidden units h (Eq. 6),
+ * y (Eq. 8), u <- offset + decay u + gain y (Eq. 10). Each output's sum runs over its inputs in order; d [H] and
+ * z [S] are scratch. The weights w have WL lanes: L (a network per lane) or 1 (one network for every lane). */
+#define W(p, i) ((p)[(int64_t)(i) * WL + (WL > 1 ? l : 0)])
+INLINE void FN(step)(const int L, const int WL, const Shape *n, const FN(Weights) *w, const REAL *restrict x,
+                     REAL *restrict u, REAL *restrict r, REAL *restrict h, REAL *restrict y, REAL *restrict d,
+                     REAL *restrict z) {
+    const int64_t I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
+    for (int64_t k = 0; k < R; k++) LANES V(r, k) = FN(sig)(V(u, n->rec[k]));
+    for (int64_t j = 0; j < H; j++) LANES V(d, j) = W(w->b_h, j);
+    for (int64_t c = 0; c < I; c++)
+        for (int64_t j = 0; j < H; j++) LANES V(d, j) = V(d, j) + V(x, c) * W(w->w_in, c * H + j);
     for (int64_t k = 0; k < R; k++)
-        for (int64_t j = 0; j < H; j++) d[j] = d[j] + r[k] * w_rec[k * H + j];
-    for (int64_t j = 0; j < H; j++) h[j] = FN(sig)(d[j]);
-    for (int64_t s = 0; s < S; s++) z[s] = b_out[s];
+        for (int64_t j = 0; j < H; j++) LANES V(d, j) = V(d, j) + V(r, k) * W(w->w_rec, k * H + j);
+    for (int64_t j = 0; j < H; j++) LANES V(h, j) = FN(sig)(V(d, j));
+    for (int64_t s = 0; s < S; s++) LANES V(z, s) = W(w->b_out, s);
     for (int64_t j = 0; j < H; j++)
-        for (int64_t s = 0; s < S; s++) z[s] = z[s] + h[j] * w_out[j * S + s];
-    for (int64_t s = 0; s < S; s++) y[s] = FN(sig)(z[s]);
-    for (int64_t s = 0; s < S; s++) u[s] = (offset[s] + decay[s] * u[s]) + gain[s] * y[s];
+        for (int64_t s = 0; s < S; s++) LANES V(z, s) = V(z, s) + V(h, j) * W(w->w_out, j * S + s);
+    for (int64_t s = 0; s < S; s++) LANES V(y, s) = FN(sig)(V(z, s));
+    for (int64_t s = 0; s < S; s++)
+        LANES V(u, s) = (W(w->offset, s) + W(w->decay, s) * V(u, s)) + W(w->gain, s) * V(y, s);
+}
+#undef W
+
+/* BPTT through one step: g comes in as dL/du(t+1) (from the later steps and this step's outputs) and leaves as
+ * dL/du(t). The parameters' gradients add up in acc, the leak's only where acc has them; g_x (or NULL) gets
+ * dL/dx(t). gy [S], gh [H] and gr [R] are scratch. */
+INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, const REAL *restrict x,
+                          const REAL *restrict r, const REAL *restrict h, const REAL *restrict y,
+                          const REAL *restrict prev, REAL *restrict g, REAL *restrict gy, REAL *restrict gh,
+                          REAL *restrict gr, const FN(Grads) *acc, REAL *restrict g_x) {
+    const int64_t I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
+    for (int64_t s = 0; s < S; s++) LANES V(gy, s) = V(g, s) * (V(w->gain, s) * (V(y, s) * ((REAL)1 - V(y, s))));
+    for (int64_t j = 0; j < H; j++) LANES V(gh, j) = 0;
+    for (int64_t s = 0; s < S; s++)
+        for (int64_t j = 0; j < H; j++) LANES V(gh, j) = V(gh, j) + V(gy, s) * V(w->w_out, j * S + s);
+    for (int64_t j = 0; j < H; j++) LANES V(gh, j) = V(gh, j) * (V(h, j) * ((REAL)1 - V(h, j)));
+    if (acc->decay)
+        for (int64_t s = 0; s < S; s++) LANES {
+            V(acc->decay, s) += (double)V(g, s) * (double)V(prev, s);
+            V(acc->gain, s) += (double)V(g, s) * (double)V(y, s);
+            V(acc->offset, s) += (double)V(g, s);
+        }
+    for (int64_t s = 0; s < S; s++) LANES V(acc->b_out, s) += (double)V(gy, s);
+    for (int64_t j = 0; j < H; j++) {
+        for (int64_t s = 0; s < S; s++) LANES V(acc->w_out, j * S + s) += (double)V(h, j) * (double)V(gy, s);
+        LANES V(acc->b_h, j) += (double)V(gh, j);
+    }
+    for (int64_t k = 0; k < R; k++)
+        for (int64_t j = 0; j < H; j++) LANES V(acc->w_rec, k * H + j) += (double)V(r, k) * (double)V(gh, j);
+    for (int64_t c = 0; c < I; c++)
+        for (int64_t j = 0; j < H; j++) LANES V(acc->w_in, c * H + j) += (double)V(x, c) * (double)V(gh, j);
+    if (g_x)
+        for (int64_t c = 0; c < I; c++) LANES {
+            REAL v = 0;
+            for (int64_t j = 0; j < H; j++) v = v + V(gh, j) * V(w->w_in, c * H + j);
+            V(g_x, c) = v;
+        }
+    /* dL/du(t): the leak, and the recurrent inputs of Eq. 6 */
+    for (int64_t s = 0; s < S; s++) LANES V(g, s) = V(g, s) * V(w->decay, s);
+    for (int64_t k = 0; k < R; k++) LANES V(gr, k) = 0;
+    for (int64_t j = 0; j < H; j++)
+        for (int64_t k = 0; k < R; k++) LANES V(gr, k) = V(gr, k) + V(gh, j) * V(w->w_rec, k * H + j);
+    for (int64_t k = 0; k < R; k++)
+        LANES V(g, n->rec[k]) = V(g, n->rec[k]) + V(gr, k) * (V(r, k) * ((REAL)1 - V(r, k)));
 }
 
-/* dims: E, B, T, I, H, S, R. x [E,B,T,I], u0 [E,B,S], reset [E,B,T] or NULL, active [E,B] or NULL.
- * Writes states u(t+1) and activations sigmoid(u(t+1)) [E,B,T,S], and saves r [E,B,T,R], h [.., H],
- * y [.., S] and the state entering each step prev [.., S]. Inactive trials are zeros. */
-void FN(scan_forward)(const int64_t *dims, const int64_t *rec, const REAL *x, const REAL *u0, const uint8_t *reset,
-                      const uint8_t *active, const REAL **p, REAL *states, REAL *act, REAL *sr, REAL *sh, REAL *sy,
-                      REAL *sprev) {
-    const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
-    REAL *u = malloc(sizeof(REAL) * (S > 0 ? S : 1));
-    for (int64_t e = 0; e < E; e++) {
-        const REAL *w_in = p[0] + e * I * H, *w_rec = p[1] + e * R * H, *b_h = p[2] + e * H;
-        const REAL *w_out = p[3] + e * H * S, *b_out = p[4] + e * S;
-        const REAL *decay = p[5] + e * S, *gain = p[6] + e * S, *offset = p[7] + e * S;
-        for (int64_t b = 0; b < B; b++) {
-            const int64_t tb = e * B + b;
-            if (active && !active[tb]) {
-                memset(states + tb * T * S, 0, sizeof(REAL) * T * S);
-                memset(act + tb * T * S, 0, sizeof(REAL) * T * S);
-                memset(sr + tb * T * R, 0, sizeof(REAL) * T * R);
-                memset(sh + tb * T * H, 0, sizeof(REAL) * T * H);
-                memset(sy + tb * T * S, 0, sizeof(REAL) * T * S);
-                memset(sprev + tb * T * S, 0, sizeof(REAL) * T * S);
-                continue;
-            }
-            memcpy(u, u0 + tb * S, sizeof(REAL) * S);
-            for (int64_t t = 0; t < T; t++) {
-                const int64_t i = tb * T + t;
-                if (reset && reset[i]) memset(u, 0, sizeof(REAL) * S);
-                memcpy(sprev + i * S, u, sizeof(REAL) * S);
-                FN(step)(I, H, S, R, rec, x + i * I, u, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset,
-                         sr + i * R, sh + i * H, sy + i * S);
-                for (int64_t s = 0; s < S; s++) {
-                    states[i * S + s] = u[s];
-                    act[i * S + s] = FN(sig)(u[s]);
-                }
-            }
+/* ---------------------------------------------------------------- the scan over sequences and its BPTT */
+
+/* The sequences first .. first + B - 1 of sc (L lanes each) through T steps, from u0 (or rest): each step's state
+ * (or NULL) and activation, and what BPTT reads: r, h, y and the state entering the step (or NULL). Where reset is
+ * set, the state is zeroed before the step; a sequence not active is zeros. u [S], d [H], z [S] are scratch. */
+INLINE void FN(scan)(const int L, const Shape *n, const FN(Weights) *w, const Scan *sc, int64_t first,
+                     REAL *u, REAL *d, REAL *z) {
+    const int64_t T = n->steps, I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
+    const REAL *x = sc->x, *u0 = sc->u0;
+    REAL *states = sc->states, *act = sc->act, *sr = sc->saved_r, *sh = sc->saved_h, *sy = sc->saved_y;
+    REAL *sprev = sc->saved_prev;
+    for (int64_t tb = first; tb < first + n->trials; tb++) {
+        const int64_t at = tb * T;
+        if (sc->active && !sc->active[tb]) {
+            REAL *const rows[6] = {states, act, sr, sh, sy, sprev};
+            const int64_t width[6] = {S, S, R, H, S, S};
+            for (int q = 0; q < 6; q++)
+                if (rows[q]) memset(rows[q] + at * width[q] * L, 0, sizeof(REAL) * T * width[q] * L);
+            continue;
+        }
+        for (int64_t s = 0; s < S; s++) LANES V(u, s) = u0 ? V(u0 + tb * S * L, s) : (REAL)0;
+        for (int64_t i = at; i < at + T; i++) {
+            if (sc->reset && sc->reset[i])
+                for (int64_t s = 0; s < S; s++) LANES V(u, s) = 0;
+            if (sprev)
+                for (int64_t s = 0; s < S; s++) LANES V(sprev + i * S * L, s) = V(u, s);
+            FN(step)(L, L, n, w, x + i * I * L, u, sr + i * R * L, sh + i * H * L, sy + i * S * L, d, z);
+            if (states)
+                for (int64_t s = 0; s < S; s++) LANES V(states + i * S * L, s) = V(u, s);
+            for (int64_t s = 0; s < S; s++) LANES V(act + i * S * L, s) = FN(sig)(V(u, s));
         }
     }
-    free(u);
 }
 
-/* BPTT of scan_forward. g_states, g_act: the upstream gradients [E,B,T,S] (either may be NULL).
- * grads: g_x [E,B,T,I] (or NULL), g_u0 [E,B,S], g_w_in [E,I,H], g_w_rec [E,R,H], g_b_h [E,H],
- * g_w_out [E,H,S], g_b_out [E,S], g_decay, g_gain, g_offset [E,S]. Each learner's weight gradients are
- * summed over its trials in order, then over time from the last step, in double. */
-void FN(scan_backward)(const int64_t *dims, const int64_t *rec, const REAL *x, const uint8_t *reset,
-                       const uint8_t *active, const REAL **p, const REAL *act, const REAL *sr, const REAL *sh,
-                       const REAL *sy, const REAL *sprev, const REAL *g_states, const REAL *g_act, REAL **g) {
-    const int64_t E = dims[0], B = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
-    const int64_t nacc = I * H + R * H + H + H * S + 4 * S;
-    double *acc = malloc(sizeof(double) * (nacc > 0 ? nacc : 1));
-    REAL *gu = malloc(sizeof(REAL) * (2 * S + H + R + 3 + H * S + H * R));
-    REAL *gy = gu + S, *gh = gy + S + 1, *gr = gh + H + 1, *w_out_t = gr + R + 1, *w_rec_t = w_out_t + H * S;
-    REAL *g_x = g[0], *g_u0 = g[1];
-    for (int64_t e = 0; e < E; e++) {
-        const REAL *w_in = p[0] + e * I * H, *w_rec = p[1] + e * R * H;
-        const REAL *w_out = p[3] + e * H * S;
-        const REAL *decay = p[5] + e * S, *gain = p[6] + e * S;
-        for (int64_t j = 0; j < H; j++) {
-            for (int64_t s = 0; s < S; s++) w_out_t[s * H + j] = w_out[j * S + s];
-            for (int64_t k = 0; k < R; k++) w_rec_t[j * R + k] = w_rec[k * H + j];
+/* BPTT of FN(scan) with the upstream gradients g_states, g_act (either may be NULL), each sequence from its last
+ * step: the parameters' gradients add up in acc over the sequences in order, then over time; g_x and g_u0 (or
+ * NULL) get the inputs' and u0's. g [S], gy [S], gh [H], gr [R] are scratch. */
+INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, const Scan *sc, int64_t first,
+                          const FN(Grads) *acc, REAL *g, REAL *gy, REAL *gh, REAL *gr) {
+    const int64_t T = n->steps, I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
+    const REAL *x = sc->x, *act = sc->act, *g_states = sc->g_states, *g_act = sc->g_act;
+    const REAL *sr = sc->saved_r, *sh = sc->saved_h, *sy = sc->saved_y, *sprev = sc->saved_prev;
+    REAL *g_x = sc->g_x, *g_u0 = sc->g_u0;
+    for (int64_t tb = first; tb < first + n->trials; tb++) {
+        const int64_t at = tb * T;
+        if (sc->active && !sc->active[tb]) {
+            if (g_x) memset(g_x + at * I * L, 0, sizeof(REAL) * T * I * L);
+            if (g_u0) memset(g_u0 + tb * S * L, 0, sizeof(REAL) * S * L);
+            continue;
         }
-        double *a_w_in = acc, *a_w_rec = a_w_in + I * H, *a_b_h = a_w_rec + R * H, *a_w_out = a_b_h + H;
-        double *a_b_out = a_w_out + H * S, *a_decay = a_b_out + S, *a_gain = a_decay + S, *a_offset = a_gain + S;
-        memset(acc, 0, sizeof(double) * nacc);
-        for (int64_t b = 0; b < B; b++) {
-            const int64_t tb = e * B + b;
-            if (active && !active[tb]) {
-                if (g_x) memset(g_x + tb * T * I, 0, sizeof(REAL) * T * I);
-                memset(g_u0 + tb * S, 0, sizeof(REAL) * S);
-                continue;
+        for (int64_t s = 0; s < S; s++) LANES V(g, s) = 0;
+        for (int64_t i = at + T - 1; i >= at; i--) {
+            for (int64_t s = 0; s < S; s++) LANES {
+                REAL gs = V(g, s);
+                if (g_states) gs = gs + V(g_states, i * S + s);
+                if (g_act) gs = gs + V(g_act, i * S + s) * (V(act, i * S + s) * ((REAL)1 - V(act, i * S + s)));
+                V(g, s) = gs;
             }
-            memset(gu, 0, sizeof(REAL) * S);
-            for (int64_t t = T - 1; t >= 0; t--) {
-                const int64_t i = tb * T + t;
-                const REAL *r = sr + i * R, *h = sh + i * H, *y = sy + i * S, *prev = sprev + i * S;
-                const REAL *xi = x + i * I;
-                /* g = dL/du(t+1): from later steps, and from this step's state and activation */
-                for (int64_t s = 0; s < S; s++) {
-                    REAL gs = gu[s];
-                    if (g_states) gs = gs + g_states[i * S + s];
-                    if (g_act) {
-                        const REAL av = act[i * S + s];
-                        gs = gs + g_act[i * S + s] * (av * ((REAL)1 - av));
-                    }
-                    gu[s] = gs;
-                }
-                for (int64_t s = 0; s < S; s++) gy[s] = gu[s] * (gain[s] * (y[s] * ((REAL)1 - y[s])));
-                for (int64_t j = 0; j < H; j++) gh[j] = 0;
-                for (int64_t s = 0; s < S; s++)
-                    for (int64_t j = 0; j < H; j++) gh[j] = gh[j] + gy[s] * w_out_t[s * H + j];
-                for (int64_t j = 0; j < H; j++) gh[j] = gh[j] * (h[j] * ((REAL)1 - h[j]));
-                for (int64_t s = 0; s < S; s++) {
-                    a_decay[s] += (double)gu[s] * (double)prev[s];
-                    a_gain[s] += (double)gu[s] * (double)y[s];
-                    a_offset[s] += (double)gu[s];
-                    a_b_out[s] += (double)gy[s];
-                }
-                for (int64_t j = 0; j < H; j++) {
-                    for (int64_t s = 0; s < S; s++) a_w_out[j * S + s] += (double)h[j] * (double)gy[s];
-                    a_b_h[j] += (double)gh[j];
-                }
-                for (int64_t k = 0; k < R; k++)
-                    for (int64_t j = 0; j < H; j++) a_w_rec[k * H + j] += (double)r[k] * (double)gh[j];
-                for (int64_t ii = 0; ii < I; ii++)
-                    for (int64_t j = 0; j < H; j++) a_w_in[ii * H + j] += (double)xi[ii] * (double)gh[j];
-                if (g_x) {
-                    for (int64_t ii = 0; ii < I; ii++) {
-                        REAL v = 0;
-                        for (int64_t j = 0; j < H; j++) v = v + gh[j] * w_in[ii * H + j];
-                        g_x[i * I + ii] = v;
-                    }
-                }
-                /* dL/du(t): the leak, and the recurrent inputs of Eq. 6 */
-                for (int64_t s = 0; s < S; s++) gu[s] = gu[s] * decay[s];
-                for (int64_t k = 0; k < R; k++) gr[k] = 0;
-                for (int64_t j = 0; j < H; j++)
-                    for (int64_t k = 0; k < R; k++) gr[k] = gr[k] + gh[j] * w_rec_t[j * R + k];
-                for (int64_t k = 0; k < R; k++) gu[rec[k]] = gu[rec[k]] + gr[k] * (r[k] * ((REAL)1 - r[k]));
-                if (reset && reset[i]) memset(gu, 0, sizeof(REAL) * S);
-            }
-            memcpy(g_u0 + tb * S, gu, sizeof(REAL) * S);
+            FN(step_back)(L, n, w, x + i * I * L, sr + i * R * L, sh + i * H * L, sy + i * S * L,
+                          sprev ? sprev + i * S * L : NULL, g, gy, gh, gr, acc, g_x ? g_x + i * I * L : NULL);
+            if (sc->reset && sc->reset[i])
+                for (int64_t s = 0; s < S; s++) LANES V(g, s) = 0;
         }
-        REAL *outs[8] = {g[2] + e * I * H, g[3] + e * R * H, g[4] + e * H, g[5] + e * H * S,
-                         g[6] + e * S, g[7] + e * S, g[8] + e * S, g[9] + e * S};
-        const int64_t sizes[8] = {I * H, R * H, H, H * S, S, S, S, S};
-        const double *src = acc;
-        for (int k = 0; k < 8; k++) {
-            for (int64_t m = 0; m < sizes[k]; m++) outs[k][m] = (REAL)src[m];
-            src += sizes[k];
+        if (g_u0)
+            for (int64_t s = 0; s < S; s++) LANES V(g_u0 + tb * S * L, s) = V(g, s);
+    }
+}
+
+/* The scan of each learner's B sequences [E, B, T, ...], for autograd (modules/fused.py). */
+int FN(scan_forward)(const Shape *n, const Net *net, const Scan *sc) {
+    enum { L = 1 };
+    REAL *u, *d, *z;
+    Arena arena = {0};
+    for (int pass = 0; pass < 2; pass++) {
+        if (pass == 1 && open_arena(&arena) != KERNEL_OK) return KERNEL_NO_MEMORY;
+        u = take(&arena, n->units, sizeof(REAL)), d = take(&arena, n->hidden, sizeof(REAL));
+        z = take(&arena, n->units, sizeof(REAL));
+    }
+    for (int64_t e = 0; e < n->learners; e++) {
+        const FN(Weights) w = FN(weights_of)(net, n, e);
+        FN(scan)(L, n, &w, sc, e * n->trials, u, d, z);
+    }
+    free(arena.base);
+    return KERNEL_OK;
+}
+
+/* Its BPTT: each learner's parameter gradients, summed in double over its sequences, then over time. */
+int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
+    enum { L = 1 };
+    const int64_t count = param_count(n);
+    int64_t size[N_PARAMS];
+    param_sizes(n, size);
+    REAL *g, *gy, *gh, *gr;
+    double *acc;
+    Arena arena = {0};
+    for (int pass = 0; pass < 2; pass++) {
+        if (pass == 1 && open_arena(&arena) != KERNEL_OK) return KERNEL_NO_MEMORY;
+        acc = take(&arena, count, sizeof(double));
+        g = take(&arena, n->units, sizeof(REAL)), gy = take(&arena, n->units, sizeof(REAL));
+        gh = take(&arena, n->hidden, sizeof(REAL)), gr = take(&arena, n->recurrent, sizeof(REAL));
+    }
+    const FN(Grads) a = FN(lay_out_grads)(acc, n, L);
+    for (int64_t e = 0; e < n->learners; e++) {
+        const FN(Weights) w = FN(weights_of)(net, n, e), out = FN(weights_of)(&sc->grad, n, e);
+        memset(acc, 0, sizeof(double) * count);
+        FN(scan_back)(L, n, &w, sc, e * n->trials, &a, g, gy, gh, gr);
+        for (int q = 0; q < N_PARAMS; q++) COPY_LANE(size[q], out.p[q], 1, 0, a.p[q], 1, 0);
+    }
+    free(arena.base);
+    return KERNEL_OK;
+}
+
+/* ---------------------------------------------------------------- one update's training */
+
+/* What training a group of L learners side by side works on, lane-major: lane l is learner g0 + l. */
+typedef struct {
+    FN(Weights) w, m, v;                    /* the parameters, and the five weights' Adam moments */
+    FN(Grads) grad;                         /* the five weights' gradients */
+    REAL *ob, *nob, *ur, *rw, *mk, *v0;     /* the trials [M T][..]; mk: 1 on a valid step; v0 or NULL */
+    REAL *phi, *kk, *inv;                   /* [1]: phi, dt / tau_value, 1 / valid steps */
+    double *count, *stats;                  /* [1] valid steps; [5]: the three losses, sum r_hat, max V */
+    REAL *sr, *sh, *sy, *act, *g_act, *td;  /* each step's r, h, y, activations, their gradients, r_hat */
+    REAL *u, *d, *z, *g, *gy, *gh, *gr;     /* one step's scratch */
+} FN(Work);
+
+static void FN(take_work)(Arena *a, FN(Work) *wk, const Shape *n, const Train *tr, int L) {
+    const int64_t MT = n->trials * n->steps, H = n->hidden, S = n->units, R = n->recurrent;
+    const int64_t params = param_count(n) * L;
+    wk->w = FN(lay_out)(take(a, params, sizeof(REAL)), n, L);
+    wk->m = FN(lay_out)(take(a, params, sizeof(REAL)), n, L);
+    wk->v = FN(lay_out)(take(a, params, sizeof(REAL)), n, L);
+    wk->grad = FN(lay_out_grads)(take(a, params, sizeof(double)), n, L);
+    wk->ob = take(a, MT * n->inputs * L, sizeof(REAL)), wk->nob = take(a, MT * tr->predicted * L, sizeof(REAL));
+    wk->ur = take(a, MT * L, sizeof(REAL)), wk->rw = take(a, MT * L, sizeof(REAL));
+    wk->mk = take(a, MT * L, sizeof(REAL)), wk->v0 = tr->value0 ? take(a, MT * L, sizeof(REAL)) : NULL;
+    wk->phi = take(a, L, sizeof(REAL)), wk->kk = take(a, L, sizeof(REAL)), wk->inv = take(a, L, sizeof(REAL));
+    wk->count = take(a, L, sizeof(double)), wk->stats = take(a, 5 * L, sizeof(double));
+    wk->sr = take(a, MT * R * L, sizeof(REAL)), wk->sh = take(a, MT * H * L, sizeof(REAL));
+    wk->sy = take(a, MT * S * L, sizeof(REAL)), wk->act = take(a, MT * S * L, sizeof(REAL));
+    wk->g_act = take(a, MT * S * L, sizeof(REAL)), wk->td = take(a, MT * L, sizeof(REAL));
+    wk->u = take(a, S * L, sizeof(REAL)), wk->d = take(a, H * L, sizeof(REAL)), wk->z = take(a, S * L, sizeof(REAL));
+    wk->g = take(a, S * L, sizeof(REAL)), wk->gy = take(a, S * L, sizeof(REAL));
+    wk->gh = take(a, H * L, sizeof(REAL)), wk->gr = take(a, R * L, sizeof(REAL));
+}
+
+/* Learner e into lane l (a lane past the last learner, live 0, repeats learner e with no valid step). */
+static void FN(gather)(int L, int l, int64_t e, int live, const Shape *n, const Net *net, const Train *tr,
+                       const FN(Work) *wk) {
+    const int64_t MT = n->trials * n->steps, I = n->inputs, P = tr->predicted, at = e * MT;
+    int64_t size[N_PARAMS];
+    param_sizes(n, size);
+    const FN(Weights) w = FN(weights_of)(net, n, e), m = FN(weights_of)(&tr->moment1, n, e);
+    const FN(Weights) v = FN(weights_of)(&tr->moment2, n, e);
+    for (int q = 0; q < N_PARAMS; q++) COPY_LANE(size[q], wk->w.p[q], L, l, w.p[q], 1, 0);
+    for (int q = 0; q < N_WEIGHTS; q++) {
+        COPY_LANE(size[q], wk->m.p[q], L, l, m.p[q], 1, 0);
+        COPY_LANE(size[q], wk->v.p[q], L, l, v.p[q], 1, 0);
+    }
+    V(wk->phi, 0) = ((const REAL *)tr->phi)[e];
+    V(wk->kk, 0) = (REAL)tr->dt / ((const REAL *)tr->tau_value)[e];
+    V(wk->count, 0) = 0.0;
+    for (int64_t i = 0; i < MT; i++) {
+        const int on = live && tr->mask[at + i];
+        V(wk->mk, i) = on ? (REAL)1 : (REAL)0;
+        if (on) V(wk->count, 0) += 1.0;
+        COPY_LANE(I, wk->ob + i * I * L, L, l, (const REAL *)tr->obs + (at + i) * I, 1, 0);
+        COPY_LANE(P, wk->nob + i * P * L, L, l, (const REAL *)tr->next_obs + (at + i) * P, 1, 0);
+        V(wk->ur, i) = ((const REAL *)tr->u_real)[at + i];
+        V(wk->rw, i) = ((const REAL *)tr->reward)[at + i];
+        if (wk->v0) V(wk->v0, i) = ((const REAL *)tr->value0)[at + i];
+    }
+    V(wk->inv, 0) = (REAL)(1.0 / (V(wk->count, 0) > 1.0 ? V(wk->count, 0) : 1.0));
+}
+
+/* Lane l back into learner e: the five weights and their moments. */
+static void FN(scatter)(int L, int l, int64_t e, const Shape *n, const Net *net, const Train *tr,
+                        const FN(Work) *wk) {
+    int64_t size[N_PARAMS];
+    param_sizes(n, size);
+    const FN(Weights) w = FN(weights_of)(net, n, e), m = FN(weights_of)(&tr->moment1, n, e);
+    const FN(Weights) v = FN(weights_of)(&tr->moment2, n, e);
+    for (int q = 0; q < N_WEIGHTS; q++) {
+        COPY_LANE(size[q], w.p[q], 1, 0, wk->w.p[q], L, l);
+        COPY_LANE(size[q], m.p[q], 1, 0, wk->m.p[q], L, l);
+        COPY_LANE(size[q], v.p[q], 1, 0, wk->v.p[q], L, l);
+    }
+}
+
+/* Eq. 5's TD error r_hat on the values (the network's, or value0's), Eq. 12's target V + r_hat and Eq. 13's gate
+ * sigma(phi r_hat): the gradients of the three losses, each a mean over the lane's valid steps, with respect to
+ * the activations; and the losses, the sum of r_hat and the largest V. */
+INLINE void FN(loss)(const int L, const Shape *n, const Train *tr, const FN(Work) *wk) {
+    const int64_t T = n->steps, MT = n->trials * T, S = n->units, P = tr->predicted;
+    const int64_t pi = tr->prediction_unit, vi = tr->value_unit, ai = tr->action_unit;
+    const REAL c_pred = (REAL)tr->prediction_coeff, c_value = (REAL)tr->value_coeff, c_action = (REAL)tr->action_coeff;
+    const REAL *act = wk->act, *mk = wk->mk, *v0 = wk->v0;
+    REAL *g_act = wk->g_act, *td = wk->td;
+    double *stats = wk->stats;
+    for (int64_t i = 0; i < MT; i++) {
+        const int last = i % T == T - 1;
+        LANES {
+            const REAL m = V(mk, i);
+            const REAL v = (v0 ? V(v0, i) : V(act, i * S + vi)) * m;
+            const REAL vn = last ? (REAL)0 : (v0 ? V(v0, i + 1) : V(act, (i + 1) * S + vi)) * V(mk, i + 1);
+            V(td, i) = (((REAL)1 - V(wk->kk, 0)) * vn + V(wk->kk, 0) * V(wk->rw, i) * m - v) * m;
         }
     }
-    free(acc);
-    free(gu);
+    LANES {
+        for (int q = 0; q < 4; q++) V(stats, q) = 0;
+        V(stats, 4) = -INFINITY;
+    }
+    for (int64_t i = 0; i < MT; i++) {
+        for (int64_t s = 0; s < S; s++) LANES V(g_act, i * S + s) = 0;
+        LANES {
+            if (V(mk, i) == 0) continue;
+            const REAL v = V(act, i * S + vi), inv = V(wk->inv, 0);
+            const REAL dv = v - ((v0 ? V(v0, i) : v) + V(td, i));
+            const REAL gate = (REAL)1 / ((REAL)1 + FN(exp)(-(V(wk->phi, 0) * V(td, i))));
+            const REAL du = V(act, i * S + ai) - V(wk->ur, i);
+            V(stats, 1) += 0.5 * (double)dv * (double)dv;
+            V(stats, 2) += 0.5 * (double)gate * (double)du * (double)du;
+            V(g_act, i * S + vi) += c_value * dv * inv;
+            V(g_act, i * S + ai) += c_action * gate * du * inv;
+            for (int64_t q = 0; pi >= 0 && q < P; q++) {
+                const REAL dp = V(act, i * S + pi + q) - V(wk->nob, i * P + q);
+                V(stats, 0) += 0.5 * (double)dp * (double)dp;
+                V(g_act, i * S + pi + q) += c_pred * dp * inv;
+            }
+            V(stats, 3) += V(td, i);
+            if (v > V(stats, 4)) V(stats, 4) = v;
+        }
+    }
+}
+
+/* torch.optim.Adam's update (no weight decay) of the five weights from their gradients, at step `step`. */
+static void FN(adam)(const Train *tr, const FN(Work) *wk, double step) {
+    const int64_t count = wk->w.decay - wk->w.w_in; /* the five weights of every lane, one after the other */
+    const double bc1 = 1.0 - pow(tr->beta1, step), bc2s = sqrt(1.0 - pow(tr->beta2, step));
+    const REAL step_size = (REAL)(tr->lr / bc1), rb2s = (REAL)bc2s, eps = (REAL)tr->eps;
+    const REAL omb1 = (REAL)(1.0 - tr->beta1), b2 = (REAL)tr->beta2, omb2 = (REAL)(1.0 - tr->beta2);
+    REAL *w = wk->w.w_in, *m = wk->m.w_in, *v = wk->v.w_in;
+    const double *g = wk->grad.w_in;
+    for (int64_t c = 0; c < count; c++) {
+        const REAL gq = (REAL)g[c];
+        m[c] = m[c] + omb1 * (gq - m[c]);
+        v[c] = v[c] * b2 + omb2 * (gq * gq);
+        const REAL denom = SQRT(v[c]) / rb2s + eps;
+        w[c] = w[c] - step_size * (m[c] / denom);
+    }
+}
+
+/* The epochs of every learner, L at a time side by side. */
+INLINE int FN(train)(const int L, const Shape *n, const Net *net, const Train *tr) {
+    const int64_t E = n->learners;
+    FN(Work) wk;
+    Arena arena = {0};
+    for (int pass = 0; pass < 2; pass++) {
+        if (pass == 1 && open_arena(&arena) != KERNEL_OK) return KERNEL_NO_MEMORY;
+        FN(take_work)(&arena, &wk, n, tr, L);
+    }
+    /* the group's trials as sequences from rest; the leak's gradients are not needed (it is not trained here) */
+    const Scan trials = {.x = wk.ob, .act = wk.act, .saved_r = wk.sr, .saved_h = wk.sh, .saved_y = wk.sy,
+                         .g_act = wk.g_act};
+    const FN(Grads) acc = {.w_in = wk.grad.w_in, .w_rec = wk.grad.w_rec, .b_h = wk.grad.b_h, .w_out = wk.grad.w_out,
+                           .b_out = wk.grad.b_out};
+    for (int64_t g0 = 0; g0 < E; g0 += L) {
+        LANES FN(gather)(L, l, g0 + l < E ? g0 + l : g0, g0 + l < E, n, net, tr, &wk);
+        for (int64_t ep = 0; ep < tr->epochs; ep++) {
+            FN(scan)(L, n, &wk.w, &trials, 0, wk.u, wk.d, wk.z);
+            FN(loss)(L, n, tr, &wk);
+            memset(acc.w_in, 0, sizeof(double) * (wk.grad.decay - wk.grad.w_in));
+            FN(scan_back)(L, n, &wk.w, &trials, 0, &acc, wk.g, wk.gy, wk.gh, wk.gr);
+            FN(adam)(tr, &wk, tr->step0 + (double)ep + 1.0);
+        }
+        for (int l = 0; l < L && g0 + l < E; l++) {
+            double *out = tr->out + (g0 + l) * 6;
+            for (int q = 0; q < 3; q++) out[q] = V(wk.stats, q) / (V(wk.count, 0) > 1.0 ? V(wk.count, 0) : 1.0);
+            out[3] = V(wk.stats, 3), out[4] = V(wk.count, 0), out[5] = V(wk.stats, 4);
+            FN(scatter)(L, l, g0 + l, n, net, tr, &wk);
+        }
+    }
+    free(arena.base);
+    return KERNEL_OK;
+}
+
+/* `epochs` steps of Adam on CTRNNActorCriticLoss (Eqs. 5, 12, 13) for each learner: the forward scan over its
+ * trials, the loss's gradients, BPTT, Adam; `lanes` train_lanes learners side by side, or 1. */
+int FN(train_epochs)(const Shape *n, const Net *net, const Train *tr, int64_t lanes) {
+    return lanes == TRAIN_LANES ? FN(train)(TRAIN_LANES, n, net, tr) : FN(train)(1, n, net, tr);
 }
 
 /* The OU recursion x[r, 0] = eps[r, 0], x[r, t] = a x[r, t - 1] + scale eps[r, t], row by row. */
@@ -661,128 +754,12 @@ void FN(ou_filter)(int64_t rows, int64_t T, const REAL *eps, REAL a, REAL scale,
     }
 }
 
-
-/* ---------------------------------------------------------------- one update's training, fused
- * The epochs of Adam on the actor-critic loss of Eqs. 12-13 (CTRNNActorCriticLoss) for each learner:
- * forward over its trials, the TD error (Eq. 5), the value target V + r_hat (Eq. 12), the gate
- * sigma(phi r_hat) (Eq. 13), the
- * gradients of the three losses (each a mean over the learner's valid steps), BPTT, one Adam step.
- * dims: E, M, T, I, H, S, R, epochs, P (prediction units), pred_idx (-1 none), value_idx, action_idx,
- *       recompute
- * coefs: prediction_coeff, value_coeff, action_coeff, dt
- * learner [E, 2]: phi, tau_value
- * data: obs [E,M,T,I], next_obs [E,M,T,P], u_real [E,M,T], reward [E,M,T], mask [E,M,T] u8, value0 [E,M,T] or NULL
- * p: w_in, w_rec, b_h, w_out, b_out (updated in place), decay, gain, offset
- * adam_m, adam_v: the five weights' Adam moments (updated in place); adam: lr, beta1, beta2, eps, step0
- * out [E, 6]: the last epoch's loss_prediction, loss_value, loss_action (each before its coefficient),
- *   sum of r_hat over valid steps, valid steps, max V over valid steps. */
-void FN(train_epochs)(const int64_t *dims, const int64_t *rec, const REAL *coefs, const REAL *learner,
-                      const REAL *obs, const REAL *next_obs, const REAL *u_real, const REAL *reward,
-                      const uint8_t *mask, const REAL *value0, REAL **p, REAL **adam_m,
-                      REAL **adam_v, const double *adam, double *out) {
-    const int64_t E = dims[0], M = dims[1], T = dims[2], I = dims[3], H = dims[4], S = dims[5], R = dims[6];
-    const int64_t epochs = dims[7], P = dims[8], pi = dims[9], vi = dims[10], ai = dims[11];
-    /* dims[12]: recompute (value0 == NULL) */
-    const REAL c_pred = coefs[0], c_value = coefs[1], c_action = coefs[2], dt = coefs[3];
-    const int64_t MT = M * T;
-    REAL *sr = malloc(sizeof(REAL) * MT * (R > 0 ? R : 1)), *sh = malloc(sizeof(REAL) * MT * H);
-    REAL *sy = malloc(sizeof(REAL) * MT * S), *sprev = malloc(sizeof(REAL) * MT * S);
-    REAL *states = malloc(sizeof(REAL) * MT * S), *act = malloc(sizeof(REAL) * MT * S);
-    REAL *g_act = malloc(sizeof(REAL) * MT * S), *td = malloc(sizeof(REAL) * MT);
-    REAL *u0 = calloc(M * S, sizeof(REAL)), *g_u0 = malloc(sizeof(REAL) * M * S);
-    uint8_t *active = malloc(M);
-    const int64_t sizes[5] = {I * H, R * H, H, H * S, S};
-    REAL *grads[10];
-    for (int k = 0; k < 5; k++) grads[k + 2] = malloc(sizeof(REAL) * sizes[k]);
-    REAL *gcoef = malloc(sizeof(REAL) * 3 * S);
-    grads[7] = gcoef; grads[8] = gcoef + S; grads[9] = gcoef + 2 * S;
-    grads[0] = NULL; grads[1] = g_u0;
-    const double lr = adam[0], b1 = adam[1], b2 = adam[2], eps = adam[3], step0 = adam[4];
-    for (int64_t e = 0; e < E; e++) {
-        const REAL phi = learner[e * 2], tau_v = learner[e * 2 + 1];
-        const REAL k = dt / tau_v;
-        const REAL *ob = obs + e * MT * I, *nob = next_obs + e * MT * P, *ur = u_real + e * MT;
-        const REAL *rw = reward + e * MT, *v0 = value0 ? value0 + e * MT : NULL;
-        const uint8_t *mk = mask + e * MT;
-        double count = 0.0;
-        for (int64_t b = 0; b < M; b++) {
-            active[b] = 0;
-            for (int64_t t = 0; t < T; t++) {
-                if (mk[b * T + t]) { active[b] = 1; count += 1.0; }
-            }
-        }
-        const REAL inv = (REAL)(1.0 / (count > 1.0 ? count : 1.0));
-        REAL *pe[8] = {p[0] + e * sizes[0], p[1] + e * sizes[1], p[2] + e * sizes[2], p[3] + e * sizes[3],
-                       p[4] + e * sizes[4], p[5] + e * S, p[6] + e * S, p[7] + e * S};
-        const int64_t d1[7] = {1, M, T, I, H, S, R};
-        for (int64_t ep = 0; ep < epochs; ep++) {
-            FN(scan_forward)(d1, rec, ob, u0, NULL, active, (const REAL **)pe, states, act, sr, sh, sy, sprev);
-            /* Eq. 5 on the (detached) values, then Eq. 12's target and Eq. 13's gate */
-            double l_pred = 0, l_val = 0, l_act = 0, td_sum = 0, vmax = -INFINITY;
-            for (int64_t b = 0; b < M; b++) {
-                for (int64_t t = 0; t < T; t++) {
-                    const int64_t i = b * T + t;
-                    const REAL m = mk[i] ? (REAL)1 : (REAL)0;
-                    const REAL v = (v0 ? v0[i] : act[i * S + vi]) * m;
-                    const REAL vn = t + 1 < T ? (v0 ? v0[i + 1] : act[(i + 1) * S + vi]) * (mk[i + 1] ? (REAL)1 : (REAL)0)
-                                              : (REAL)0;
-                    td[i] = (((REAL)1 - k) * vn + k * rw[i] * m - v) * m;
-                }
-            }
-            memset(g_act, 0, sizeof(REAL) * MT * S);
-            for (int64_t i = 0; i < MT; i++) {
-                if (!mk[i]) continue;
-                const REAL v = act[i * S + vi];
-                const REAL stored = v0 ? v0[i] : v;
-                const REAL dv = v - (stored + td[i]);
-                const REAL gx = phi * td[i];
-                const REAL gate = (REAL)1 / ((REAL)1 + FN(exp)(-gx));
-                const REAL du = act[i * S + ai] - ur[i];
-                l_val += 0.5 * (double)dv * (double)dv;
-                l_act += 0.5 * (double)gate * (double)du * (double)du;
-                g_act[i * S + vi] += c_value * dv * inv;
-                g_act[i * S + ai] += c_action * gate * du * inv;
-                if (pi >= 0) {
-                    for (int64_t q = 0; q < P; q++) {
-                        const REAL dp = act[i * S + pi + q] - nob[i * P + q];
-                        l_pred += 0.5 * (double)dp * (double)dp;
-                        g_act[i * S + pi + q] += c_pred * dp * inv;
-                    }
-                }
-                td_sum += td[i];
-                if (v > vmax) vmax = v;
-            }
-            if (ep == epochs - 1) {
-                const double n = count > 1.0 ? count : 1.0;
-                out[e * 6 + 0] = l_pred / n; out[e * 6 + 1] = l_val / n; out[e * 6 + 2] = l_act / n;
-                out[e * 6 + 3] = td_sum; out[e * 6 + 4] = count; out[e * 6 + 5] = vmax;
-            }
-            FN(scan_backward)(d1, rec, ob, NULL, active, (const REAL **)pe, act, sr, sh, sy, sprev, NULL, g_act, grads);
-            /* Adam (torch.optim.Adam's update, no weight decay) */
-            const double step = step0 + (double)ep + 1.0;
-            const double bc1 = 1.0 - pow(b1, step), bc2s = sqrt(1.0 - pow(b2, step));
-            const REAL step_size = (REAL)(lr / bc1), rb2s = (REAL)bc2s, reps = (REAL)eps;
-            const REAL omb1 = (REAL)(1.0 - b1), rb2 = (REAL)b2, omb2 = (REAL)(1.0 - b2);
-            for (int kq = 0; kq < 5; kq++) {
-                REAL *w = pe[kq], *mm = adam_m[kq] + e * sizes[kq], *vv = adam_v[kq] + e * sizes[kq];
-                const REAL *g = grads[kq + 2];
-                for (int64_t q = 0; q < sizes[kq]; q++) {
-                    mm[q] = mm[q] + omb1 * (g[q] - mm[q]);
-                    vv[q] = vv[q] * rb2 + omb2 * (g[q] * g[q]);
-                    const REAL denom = SQRT(vv[q]) / rb2s + reps;
-                    w[q] = w[q] - step_size * (mm[q] / denom);
-                }
-            }
-        }
-    }
-    free(sr); free(sh); free(sy); free(sprev); free(states); free(act); free(g_act); free(td);
-    free(u0); free(g_u0); free(active); free(gcoef);
-    for (int k = 0; k < 5; k++) free(grads[k + 2]);
-}
-
 /* Elementwise logistic sigmoid, the same code for every element. */
 void FN(sigmoid)(int64_t n, const REAL *x, REAL *out) {
     for (int64_t i = 0; i < n; i++) out[i] = FN(sig)(x[i]);
 }
 
+#undef REAL
+#undef FN
+#undef SQRT
 #endif

@@ -81,11 +81,23 @@ def cell_weights(cell) -> list[torch.Tensor]:
         return [t.unsqueeze(0) for t in out] if w[0].dim() == 2 else out
 
 
+# What the rollout kernel writes, [E, B, T, ...]: name -> (dtype, the trailing size: observations, units or none).
+_OUTPUTS = {
+    "obs": (torch.float32, "obs"), "theta": (torch.float32, None), "theta_dot": (torch.float32, None),
+    "state": (torch.float32, "units"), "episode_reward": (torch.float32, None), "act": (torch.float32, "units"),
+    "next_state": (torch.float32, "units"), "action": (torch.float32, None), "next_obs": (torch.float32, "obs"),
+    "next_theta": (torch.float32, None), "next_theta_dot": (torch.float32, None), "reward": (torch.float32, None),
+    "next_episode_reward": (torch.float32, None), "step_count": (torch.int64, None),
+    "next_step_count": (torch.int64, None), "is_init": (torch.uint8, None), "terminated": (torch.uint8, None),
+    "truncated": (torch.uint8, None),
+}
+
+
 def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, *,
                         value_index: int, action_index: int, action_low: float, action_high: float):
     """The ``rollout`` kernel's arguments and its output buffers, for :func:`native_rollout` (or a benchmark
-    that times the bare call): ``lib.rollout(*args)`` fills ``outs``. ``args`` are pointers into ``outs``
-    and into the tensors of ``keep``: hold all three while the kernel may run."""
+    that times the bare call): ``lib.rollout(*args)`` fills the tensors of ``outs`` (by name). ``args`` point
+    into ``outs`` and into the tensors of ``keep``: hold all three while the kernel may run."""
     obs_size = 1 if spec["velocity_scale"] is None else 2
     if cell.input_size != obs_size:
         raise ValueError(f"the cell takes {cell.input_size} inputs, the env observes {obs_size}.")
@@ -94,31 +106,21 @@ def rollout_kernel_args(spec: dict, cell, steps: int, noise: torch.Tensor, *,
     total = math.prod(spec["batch_size"])
     if total % n:
         raise ValueError(f"{n} networks do not divide a batch of {tuple(spec['batch_size'])} pendulums.")
-    k = total // n
-    H, S, R = cell.hidden_size, cell.state_size, len(cell._rec_idx)
-    T = int(steps)
+    k, T = total // n, int(steps)
     noise = noise.to(torch.float32).reshape(n, k, -1).contiguous()
-    dims = _native.int_array([
-        n, k, T, obs_size, H, S, R, value_index, action_index, noise.shape[-1], spec["max_steps"], spec["substeps"],
-        spec["integrator"], spec["mapping"], int(obs_size == 2),
-    ])
-    a, b, h, inertia, max_torque = spec["params"]
-    envp = torch.tensor([a, b, h, inertia, max_torque, spec["velocity_scale"] or 0.0, action_low, action_high,
-                         OVER_ROTATION], dtype=torch.float64)
-    f32, u8, i64 = torch.float32, torch.uint8, torch.int64
-    shape = (n, k, T)
-    outs = [
-        torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
-        torch.empty(*shape, S, dtype=f32), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=i64),
-        torch.empty(*shape, dtype=f32), torch.empty(*shape, S, dtype=f32), torch.empty(*shape, S, dtype=f32),
-        torch.empty(*shape, dtype=f32), torch.empty(*shape, obs_size, dtype=f32), torch.empty(*shape, dtype=f32),
-        torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32), torch.empty(*shape, dtype=f32),
-        torch.empty(*shape, dtype=i64), torch.empty(*shape, dtype=u8), torch.empty(*shape, dtype=u8),
-    ]
-    keep = (dims, envp, params, noise, cell._rec_idx)
-    args = (_native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(envp), _native.ptr_array(params),
-            _native.ptr(noise), _native.ptr_array(outs))
-    return args, outs, keep
+    size = {"obs": (obs_size,), "units": (cell.state_size,), None: ()}
+    outs = {name: torch.empty(n, k, T, *size[extra], dtype=dtype) for name, (dtype, extra) in _OUTPUTS.items()}
+    gravity, damping, h, inertia, max_torque = spec["params"]
+    rollout = _native.Rollout(
+        value_unit=value_index, action_unit=action_index, noise_steps=noise.shape[-1], max_steps=spec["max_steps"],
+        substeps=spec["substeps"], integrator=spec["integrator"], mapping=spec["mapping"], gravity=gravity,
+        damping=damping, h=h, inertia=inertia, max_torque=max_torque, velocity_scale=spec["velocity_scale"] or 0.0,
+        action_low=action_low, action_high=action_high, over_rotation=OVER_ROTATION, noise=_native.ptr(noise),
+        **{name: _native.ptr(t) for name, t in outs.items()},
+    )
+    shape = _native.Shape(n, k, T, obs_size, cell.hidden_size, cell.state_size, len(cell._rec_idx),
+                          _native.ptr(cell._rec_idx))
+    return (shape, _native.net(params), rollout), outs, (params, noise, cell._rec_idx)
 
 
 def native_rollout(
@@ -157,9 +159,7 @@ def native_rollout(
     args, outs, _keep = rollout_kernel_args(spec, cell, steps, noise, value_index=value_index,
                                             action_index=action_index, action_low=action_low, action_high=action_high)
     lib.rollout(*args)
-    T, obs_size = int(steps), outs[0].shape[-1]
-    (obs, theta, theta_dot, state, is_init, step, ep_reward, act, next_state, action, next_obs, next_theta,
-     next_theta_dot, reward, next_ep_reward, next_step, terminated, truncated) = outs
+    T, obs_size = int(steps), outs["obs"].shape[-1]
     out_batch = (*batch, T)
 
     def col(t):  # [n, k, T] -> batch + (T, 1)
@@ -170,34 +170,35 @@ def native_rollout(
 
     output_size = cell.output_size
     false = torch.zeros(*out_batch, 1, dtype=torch.bool)
-    terminated, truncated = col(terminated).bool(), col(truncated).bool()
+    terminated, truncated = col(outs["terminated"]).bool(), col(outs["truncated"]).bool()
+    act = vec(outs["act"])
     root = {
-        keys["observation"]: vec(obs),
-        ("truth", "theta"): col(theta),
-        ("truth", "theta_dot"): col(theta_dot),
-        keys["state"]: vec(state),
-        "is_init": col(is_init).bool(),
-        "step_count": col(step),
-        "episode_reward": col(ep_reward),
+        keys["observation"]: vec(outs["obs"]),
+        ("truth", "theta"): col(outs["theta"]),
+        ("truth", "theta_dot"): col(outs["theta_dot"]),
+        keys["state"]: vec(outs["state"]),
+        "is_init": col(outs["is_init"]).bool(),
+        "step_count": col(outs["step_count"]),
+        "episode_reward": col(outs["episode_reward"]),
         "done": false,
         "terminated": false.clone(),
         "truncated": false.clone(),
-        keys["output"]: vec(act)[..., :output_size],
-        keys["value"]: vec(act)[..., value_index : value_index + 1],
-        keys["action"]: col(action),
+        keys["output"]: act[..., :output_size],
+        keys["value"]: act[..., value_index : value_index + 1],
+        keys["action"]: col(outs["action"]),
     }
     if keys.get("context") is not None:
-        root[keys["context"]] = vec(act)[..., output_size:]
+        root[keys["context"]] = act[..., output_size:]
     if prediction_index is not None:
-        root[keys["prediction"]] = vec(act)[..., prediction_index : prediction_index + obs_size]
+        root[keys["prediction"]] = act[..., prediction_index : prediction_index + obs_size]
     nxt = {
-        keys["observation"]: vec(next_obs),
-        ("truth", "theta"): col(next_theta),
-        ("truth", "theta_dot"): col(next_theta_dot),
-        keys["state"]: vec(next_state),
-        "reward": col(reward),
-        "episode_reward": col(next_ep_reward),
-        "step_count": col(next_step),
+        keys["observation"]: vec(outs["next_obs"]),
+        ("truth", "theta"): col(outs["next_theta"]),
+        ("truth", "theta_dot"): col(outs["next_theta_dot"]),
+        keys["state"]: vec(outs["next_state"]),
+        "reward": col(outs["reward"]),
+        "episode_reward": col(outs["next_episode_reward"]),
+        "step_count": col(outs["next_step_count"]),
         "terminated": terminated,
         "truncated": truncated,
         "done": terminated | truncated,

@@ -106,43 +106,35 @@ class _NativeScan(torch.autograd.Function):
     def forward(ctx, x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec):
         from .. import _native
 
-        lib = _native.library()
-        suffix = "f64" if x.dtype == torch.float64 else "f32"
         E, B, T, I = x.shape
-        H, S, R = w_in.shape[-1], w_out.shape[-1], rec.numel()
-        dims = _native.int_array([E, B, T, I, H, S, R])
+        S = w_out.shape[-1]
+        shape = _native.Shape(E, B, T, I, w_in.shape[-1], S, rec.numel(), _native.ptr(rec))
         params = [t.contiguous() for t in (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)]
-        x = x.contiguous()
-        u0 = u0.contiguous()
+        x, u0 = x.contiguous(), u0.contiguous()
         new = x.new_empty
         states, act = new(E, B, T, S), new(E, B, T, S)
-        sr, sh, sy, sprev = new(E, B, T, R), new(E, B, T, H), new(E, B, T, S), new(E, B, T, S)
-        getattr(lib, f"scan_forward_{suffix}")(
-            _native.ptr(dims), _native.ptr(rec), _native.ptr(x), _native.ptr(u0), _native.ptr(reset),
-            _native.ptr(active), _native.ptr_array(params), *map(_native.ptr, (states, act, sr, sh, sy, sprev)),
-        )
-        ctx.save_for_backward(x, act, sr, sh, sy, sprev, *params)
-        ctx.extra = (reset, active, rec, dims, suffix)
+        saved = new(E, B, T, rec.numel()), new(E, B, T, w_in.shape[-1]), new(E, B, T, S), new(E, B, T, S)
+        scan = _native.Scan(*map(_native.ptr, (x, u0, reset, active, states, act, *saved)))
+        _native.kernel("scan_forward", x.dtype)(shape, _native.net(params), scan)
+        ctx.save_for_backward(x, act, *saved, *params)
+        ctx.extra = (reset, active, rec, shape)
         return states, act
 
     @staticmethod
     def backward(ctx, g_states, g_act):
         from .. import _native
 
-        lib = _native.library()
-        x, act, sr, sh, sy, sprev, *params = ctx.saved_tensors
-        reset, active, rec, dims, suffix = ctx.extra
+        x, act, *saved_and_params = ctx.saved_tensors
+        saved, params = saved_and_params[:4], saved_and_params[4:]
+        reset, active, rec, shape = ctx.extra
         E, B, T, I = x.shape
-        S = sy.shape[-1]
         g_x = x.new_empty(E, B, T, I) if ctx.needs_input_grad[0] else None
-        grads = [g_x, x.new_empty(E, B, S)] + [torch.empty_like(p) for p in params]
+        grads = [g_x, x.new_empty(E, B, act.shape[-1])] + [torch.empty_like(p) for p in params]
         g_states = None if g_states is None else g_states.contiguous()
         g_act = None if g_act is None else g_act.contiguous()
-        getattr(lib, f"scan_backward_{suffix}")(
-            _native.ptr(dims), _native.ptr(rec), _native.ptr(x), _native.ptr(reset), _native.ptr(active),
-            _native.ptr_array(params), *map(_native.ptr, (act, sr, sh, sy, sprev, g_states, g_act)),
-            _native.ptr_array(grads),
-        )
+        scan = _native.Scan(*map(_native.ptr, (x, None, reset, active, None, act, *saved, g_states, g_act, *grads[:2])),
+                            grad=_native.net(grads[2:]))
+        _native.kernel("scan_backward", x.dtype)(shape, _native.net(params), scan)
         return (*grads, None, None, None)
 
 

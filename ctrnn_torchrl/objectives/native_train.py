@@ -58,48 +58,48 @@ def native_train_epochs(
     cell = loss.cell
     keys = loss.tensor_keys
     dtype = params[0].dtype
-    suffix = "f64" if dtype == torch.float64 else "f32"
     state = optimizer.state
     for p in params:
         if p not in state or "exp_avg" not in state[p]:
             state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}
-    step0 = float(state[params[0]]["step"])
     group = optimizer.param_groups[0]
     mask = batch.get(keys.mask).reshape(batch.batch_size)
-    obs = batch.get(keys.observation).to(dtype).contiguous()
-    next_obs = batch.get(("next", keys.observation)).to(dtype).contiguous()
-    action = batch.get(keys.action).squeeze(-1)
-    u_real = ((action - loss.action_low) / (loss.action_high - loss.action_low)).to(dtype).contiguous()
-    reward = batch.get(("next", keys.reward)).squeeze(-1).to(dtype).contiguous()
-    value0 = None if loss.recompute_targets else batch.get(keys.value).squeeze(-1).to(dtype).contiguous()
     n, m, t = mask.shape
 
-    def per(value):
-        return torch.as_tensor(value, dtype=dtype).reshape(-1).expand(n)
+    def real(value):  # the kernel's float type, contiguous
+        return value.to(dtype).contiguous()
 
-    learner = torch.stack([per(loss.phi), per(loss.tau_value)], -1).contiguous()
-    pred = -1 if loss.prediction_index is None else loss.prediction_index
-    dims = _native.int_array([n, m, t, obs.shape[-1], cell.hidden_size, cell.state_size, len(cell._rec_idx), epochs,
-                              next_obs.shape[-1], pred, loss.value_index, loss.action_index,
-                              int(loss.recompute_targets)])
-    coefs = torch.tensor([loss.prediction_coeff, loss.value_coeff, loss.action_coeff, loss.dt], dtype=dtype)
-    adam = torch.tensor([group["lr"], *group["betas"], group["eps"], step0], dtype=torch.float64)
-    out = torch.zeros(n, 6, dtype=torch.float64)
-    mask8 = mask.to(torch.uint8).contiguous()
-    coef = [c.to(dtype).contiguous() for c in coef]
+    def per(value):  # a number, or one per learner: [N]
+        return torch.as_tensor(value, dtype=dtype).reshape(-1).expand(n).contiguous()
+
+    obs, next_obs = real(batch.get(keys.observation)), real(batch.get(("next", keys.observation)))
+    u_real = real((batch.get(keys.action).squeeze(-1) - loss.action_low) / (loss.action_high - loss.action_low))
+    arrays = {
+        "phi": per(loss.phi), "tau_value": per(loss.tau_value), "obs": obs, "next_obs": next_obs, "u_real": u_real,
+        "reward": real(batch.get(("next", keys.reward)).squeeze(-1)), "mask": mask.to(torch.uint8).contiguous(),
+        "value0": None if loss.recompute_targets else real(batch.get(keys.value).squeeze(-1)),
+        "out": torch.zeros(n, 6, dtype=torch.float64),
+    }
+    train = _native.Train(
+        epochs=epochs, predicted=next_obs.shape[-1], prediction_unit=-1 if loss.prediction_index is None else
+        loss.prediction_index, value_unit=loss.value_index, action_unit=loss.action_index,
+        prediction_coeff=loss.prediction_coeff, value_coeff=loss.value_coeff, action_coeff=loss.action_coeff,
+        dt=loss.dt, moment1=_native.net([state[p]["exp_avg"] for p in params]),
+        moment2=_native.net([state[p]["exp_avg_sq"] for p in params]), lr=group["lr"], beta1=group["betas"][0],
+        beta2=group["betas"][1], eps=group["eps"], step0=float(state[params[0]]["step"]),
+        **{name: _native.ptr(value) for name, value in arrays.items()},
+    )
+    shape = _native.Shape(n, m, t, obs.shape[-1], cell.hidden_size, cell.state_size, len(cell._rec_idx),
+                          _native.ptr(cell._rec_idx))
+    weights = [p.data for p in params] + [real(c) for c in coef]  # held while the kernel runs
+    # float32 learners side by side in SIMD lanes (the same arithmetic as one by one, bit for bit)
+    width = lib.train_lanes if dtype == torch.float32 and n > 1 and lanes else 1
     with torch.no_grad():
-        # float32 learners side by side in SIMD lanes (the same arithmetic as one by one, bit for bit)
-        kernel = lib.train_epochs_lanes_f32 if suffix == "f32" and n > 1 and lanes else getattr(lib, f"train_epochs_{suffix}")
-        kernel(
-            _native.ptr(dims), _native.ptr(cell._rec_idx), _native.ptr(coefs), _native.ptr(learner), _native.ptr(obs),
-            _native.ptr(next_obs), _native.ptr(u_real), _native.ptr(reward), _native.ptr(mask8), _native.ptr(value0),
-            _native.ptr_array([p.data for p in params] + coef),
-            _native.ptr_array([state[p]["exp_avg"] for p in params]),
-            _native.ptr_array([state[p]["exp_avg_sq"] for p in params]), _native.ptr(adam), _native.ptr(out),
-        )
+        _native.kernel("train_epochs", dtype)(shape, _native.net(weights), train, width)
         for p in params:
             state[p]["step"] += epochs
     optimizer._opt_called = True  # an optimizer step happened (what an lr scheduler checks)
+    out = arrays["out"]
     steps = out[:, 4].sum().clamp_min(1.0)
     return {
         "loss_prediction": float(loss.prediction_coeff * out[:, 0].sum()) if loss.prediction_index is not None else 0.0,
