@@ -72,6 +72,7 @@ def test_reference_is_converged(ref_traj):
     assert np.abs(ref_traj[:, 0]).max() > 2.5  # the test covers the nonlinear range
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 @pytest.mark.parametrize("batch_size", [None, 2])  # Python-float and NumPy paths
 def test_trajectory_matches_exact_ode(ref_traj, batch_size):
     env = SwingUpPendulumEnv(batch_size=batch_size, dtype=torch.float64)

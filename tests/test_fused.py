@@ -11,6 +11,7 @@ def _cell(feedback=(1, 2), seed=0, **kw):
     return CTRNNCell(1, 4, 2, 3, feedback=feedback, **kw).double()
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 @pytest.mark.parametrize("feedback", [(1, 2), (2, 0), ()])
 def test_fused_matches_the_step_loop_values_and_gradients(feedback):
     cell = _cell(feedback, learn_tau=True)
@@ -29,6 +30,7 @@ def test_fused_matches_the_step_loop_values_and_gradients(feedback):
     assert torch.autograd.gradcheck(lambda x, u: cell.scan_states(x, u, is_init, fused=True), (x, u))
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_fused_with_stacked_learners():
     cells = [_cell(seed=s) for s in range(3)]
     params = TensorDict.from_modules(*cells, as_module=True)

@@ -23,6 +23,7 @@ def _returns(learners, trials):
     return torch.stack([learners.run_trial()["returns"] for _ in range(trials)], -1)
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_learner_k_of_a_batch_equals_a_single_run():
     settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2,
                                    "sigma_decay_trials": 3},
@@ -75,6 +76,7 @@ def test_policy_of_one_learner_replays_its_noise_free_trial():
         learners.policy_of(2)
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_trials_per_update_runs_k_trials_per_learner_then_trains_once():
     learners = BatchedLearners([0, 1], SMALL.replace(trials_per_update=3, lr_end=0.004, lr_decay_trials=6))
     first = learners.params.clone()

@@ -275,6 +275,7 @@ def test_module_reset_restores_the_initial_state():
     torch.testing.assert_close(module(no_reset)["ctrnn_output"], first["ctrnn_output"], rtol=0, atol=0)
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 @pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
 def test_module_step_and_sequence_modes_agree(batch):
     module = paper_module()
@@ -488,6 +489,7 @@ def test_docstring_examples(module):
     assert result.attempted > 0 and result.failed == 0
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_trial_noise_draws_each_learners_trials_from_its_own_generator():
     from ctrnn_torchrl.modules import TrialOUNoise
 
@@ -525,6 +527,7 @@ def test_ctrnn_module_refuses_a_nan_observation_naming_the_key_and_index():
         module(td)
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_ctrnn_module_fused_matches_the_autograd_scan():
     """CTRNNModule(fused=True): the same outputs and gradients in recurrent mode, resets included."""
     torch.manual_seed(0)

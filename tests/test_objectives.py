@@ -67,6 +67,7 @@ def _trials(B=2, T=6, obs=1):
     )
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_eq13_weights_and_action_loss_by_hand():
     torch.manual_seed(0)
     cell = CTRNNCell(1, 4, 2, 3, feedback=(1, 2))
@@ -117,6 +118,7 @@ def test_a_failed_short_trial_contributes_nothing_past_its_end():
     assert all(torch.isfinite(p.grad).all() for p in cell.parameters())
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_ensemble_loss_equals_the_sum_of_single_losses():
     cells = []
     for s in range(3):
