@@ -57,11 +57,11 @@ def measure(n: int, k: int, epochs: int, updates: int) -> dict:
     config = PRESETS["default"].replace(trials_per_update=k, epochs=epochs)
     learners = BatchedLearners(list(range(n)), config, evaluate_every_update=True)
     while min(len(b) for b in learners.buffers) < config.train_trials:
-        learners.run_trial()
+        learners.update()
     wall = collect = train = evaluate = 0.0
     for _ in range(updates):
         t0 = time.perf_counter()
-        result = learners.run_trial()
+        result = learners.update()
         wall += time.perf_counter() - t0
         collect += result["collect_s"]
         train += result["train_s"]

@@ -12,7 +12,7 @@ reward mapped to ``[0, 1]``).
 Each learner's task is seeded with the learner's seed, so a run repeats and a
 learner sees the same episodes whatever batch it runs in. Each trial: every
 learner runs one episode with exploration noise -> offers it to its database ->
-trains (``BatchedLearners.run_trial``). At the end, every learner's network
+trains (``BatchedLearners.update``). At the end, every learner's network
 runs noise-free from ``--eval-starts`` fixed starts, as does a constant
 mid-range action (no torque) for reference. ``metrics.json`` and
 ``summary.md`` report returns on Gymnasium's own reward scale (the reward map
@@ -252,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     bar = tqdm(range(args.max_trials), desc="trial")
     for trial in bar:
-        result = learners.run_trial()
+        result = learners.update()
         episode, steps = gym_returns(learners.env, result["rollout"])
         for k, logger in enumerate(loggers):
             returns[k].append(float(episode[k]))

@@ -5,7 +5,7 @@ import torch
 from ctrnn_torchrl import _native
 from ctrnn_torchrl.envs import make_swingup_env
 from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
-from ctrnn_torchrl.envs.native import native_rollout, swingup_kernel_env
+from ctrnn_torchrl.envs.native import native_rollout, rollout_layout, swingup_kernel_env
 
 pytestmark = pytest.mark.skipif(not _native.available(), reason="the native kernels are not built")
 
@@ -23,7 +23,7 @@ def _compare(learners, steps, env=None, tol=1e-6):
     with learners.params.to_module(learners.module.cell):
         ref = env.rollout(steps, learners.policy, break_when_any_done=False)
         fast = native_rollout(spec, learners.module.cell, steps, learners.noise.noise, action_low=-2.0,
-                              action_high=2.0, keys=KEYS, **learners._indices)
+                              action_high=2.0, keys=KEYS, **rollout_layout(learners.module, learners.policy[1])[1])
     assert set(ref.keys(True, True)) == set(fast.keys(True, True))
     for key in ref.keys(True, True):
         a, b = ref.get(key), fast.get(key)

@@ -94,7 +94,7 @@ def test_learners_in_simd_lanes_compute_what_they_compute_one_by_one():
 
     learners = BatchedLearners(list(range(18)), LearnerConfig(epochs=2, train_trials=4, trials_per_update=2))
     for _ in range(3):
-        learners.run_trial()
+        learners.update()
     batch = learners._training_batch()
     results = []
     for lanes in (True, False):

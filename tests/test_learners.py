@@ -20,7 +20,7 @@ SMALL = LearnerConfig(epochs=3, train_trials=4, sigma_decay_trials=5)
 
 
 def _returns(learners, trials):
-    return torch.stack([learners.run_trial()["returns"] for _ in range(trials)], -1)
+    return torch.stack([learners.update()["returns"] for _ in range(trials)], -1)
 
 
 @pytest.mark.usefixtures("paths")  # and on the torch paths
@@ -40,36 +40,37 @@ def test_learning_changes_the_policy_and_the_database_fills():
     first = learners.params.clone()
     result = None
     for _ in range(4):
-        result = learners.run_trial()
+        result = learners.update()
     assert len(learners.buffers[0]) >= 1
     assert (learners.params["w_out"] - first["w_out"]).abs().max() > 1e-3
     assert result["rollout"].shape == (1, 120)
     assert learners.buffers[0].trials_offered == 4
+    assert BatchedLearners.run_trial is BatchedLearners.update  # the earlier name stays
 
 
 def test_learning_rate_decays_to_lr_end_then_stays():
     learners = BatchedLearners([0], SMALL.replace(lr=0.01, lr_end=0.002, lr_decay_trials=4))
     lrs = []
     for _ in range(6):
-        learners.run_trial()
+        learners.update()
         lrs.append(learners.optimizer.param_groups[0]["lr"])
     assert lrs == pytest.approx([0.008, 0.006, 0.004, 0.002, 0.002, 0.002])
     constant = BatchedLearners([0], SMALL)
-    constant.run_trial()
+    constant.update()
     assert constant.optimizer.param_groups[0]["lr"] == pytest.approx(SMALL.lr)
 
 
 def test_policy_of_one_learner_replays_its_noise_free_trial():
     learners = BatchedLearners([0, 1], SMALL)
     for _ in range(3):
-        learners.run_trial()
+        learners.update()
     expected = learners.evaluate()[1].get(("next", "reward"))
     policy = learners.policy_of(1)
     env = make_swingup_env()
     env.append_transform(policy[0].make_tensordict_primer())
     rollout = env.rollout(120, policy, break_when_any_done=False)
     torch.testing.assert_close(rollout.get(("next", "reward")), expected, atol=1e-4, rtol=0)
-    learners.run_trial()  # a copy: further training leaves it alone
+    learners.update()  # a copy: further training leaves it alone
     torch.testing.assert_close(env.rollout(120, policy, break_when_any_done=False).get(("next", "reward")), expected,
                                atol=1e-4, rtol=0)
     with pytest.raises(IndexError, match="learner index 2"):
@@ -80,7 +81,7 @@ def test_policy_of_one_learner_replays_its_noise_free_trial():
 def test_trials_per_update_runs_k_trials_per_learner_then_trains_once():
     learners = BatchedLearners([0, 1], SMALL.replace(trials_per_update=3, lr_end=0.004, lr_decay_trials=6))
     first = learners.params.clone()
-    result = learners.run_trial()
+    result = learners.update()
     assert learners.trial == 3
     assert result["returns"].shape == result["stored"].shape == result["holds"].shape == (2, 3)
     assert result["rollout"].shape == (2, 3, 120)
@@ -136,7 +137,7 @@ def test_summary_has_a_row_per_setting_of_a_sweep(tmp_path):
     records = [LearnerRecord(f"seed{s}_phi{o['phi']}", s, c) for s, o, c in
                zip(seeds * 2, [o for o in settings for _ in seeds], learners.configs)]
     for trial in range(2):
-        result = learners.run_trial()
+        result = learners.update()
         evaluation = learners.evaluate()
         for k, rec in enumerate(records):
             rec.record(trial, result, k, 1.0, collect_s=0.1, train_s=0.1)
@@ -182,7 +183,7 @@ def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
     alone = BatchedLearners([1], config, settings[1:2])
     assert batched.native and alone.native
     for _ in range(6):
-        a, b = batched.run_trial(), alone.run_trial()
+        a, b = batched.update(), alone.update()
         assert torch.equal(a["returns"][1], b["returns"][0])
         assert torch.equal(a["rollout"][1].get("action"), b["rollout"][0].get("action"))
     for key, value in batched.params.items(True, True):

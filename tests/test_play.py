@@ -168,7 +168,7 @@ def test_a_saved_policy_runs_in_the_env_it_learnt_in(tmp_path, mapping):
     from ctrnn_torchrl.analysis.animation import swingup_rollout
 
     learners = BatchedLearners([0], LearnerConfig(epochs=1, angle_mapping=mapping))
-    learners.run_trial()
+    learners.update()
     own = learners.evaluate()["next", "truth", "theta"][0]
     save_policy(learners.policy_of(0), tmp_path / "p.pt", metadata={"config": asdict(learners.config)})
     replay = swingup_rollout(load_policy(tmp_path / "p.pt"), 120)["next", "truth", "theta"]

@@ -87,7 +87,7 @@ class LearnerRecord:
         return sum(self.stored)
 
     def record(self, trial: int, result: dict, k: int, wall: float, *, collect_s: float, train_s: float) -> None:
-        """Adds learner ``k``'s part of one :meth:`BatchedLearners.run_trial` result.
+        """Adds learner ``k``'s part of one :meth:`BatchedLearners.update` result.
 
         ``trial`` is the index of its first trial (a result holds ``K`` trials
         per learner with ``trials_per_update``, ``[N, K]``).
