@@ -1,7 +1,7 @@
 """Reproduce Arie et al. (2007): a CTRNN actor-critic learns the pendulum swing-up from the angle alone.
 
 Each update (Sec. 2.4, 3): every learner collects 6 s trials with exploration
-noise (``trials_per_update`` of them, 16 in the default preset, 1 in the
+noise (``trials_per_update`` of them, 8 in the default preset, 1 in the
 paper's) -> the failure penalty rewrites the last five rewards of an
 over-rotation -> each trial is offered to the learner's consolidation database
 (stored if its total beats a fraction of the best) -> the CTRNN is trained by
