@@ -92,6 +92,21 @@ static int64_t param_count(const Shape *n) {
     return total;
 }
 
+/* Where each parameter array starts when the eight lie one after the other in L lanes (the five weights
+ * contiguous, for Adam). */
+static void param_starts(const Shape *n, int L, int64_t at[N_PARAMS]) {
+    int64_t size[N_PARAMS];
+    param_sizes(n, size);
+    at[0] = 0;
+    for (int q = 1; q < N_PARAMS; q++) at[q] = at[q - 1] + size[q - 1] * L;
+}
+
+/* The eight arrays of one network's parameters (Net's order) with elements of type T, and a way to point them
+ * into one block laid out by param_starts (a NULL block: all NULL). */
+#define PARAMS(T) union { struct { T *w_in, *w_rec, *b_h, *w_out, *b_out, *decay, *gain, *offset; }; T *p[N_PARAMS]; }
+#define POINT(params, block, at) \
+    for (int q_ = 0; q_ < N_PARAMS; q_++) (params).p[q_] = (block) ? (block) + (at)[q_] : NULL
+
 /* A kernel's work memory: one allocation cut into 64-byte aligned pieces. The code that cuts it runs twice,
  * first on an empty arena (base NULL, every piece NULL) that only counts, then on the allocated one. */
 typedef struct {
@@ -347,33 +362,9 @@ static inline double FN(exp)(double x) { return exp(x); }
 
 static inline REAL FN(sig)(REAL x) { return (REAL)1 / ((REAL)1 + FN(exp)(-x)); }
 
-/* A network's parameters (Net's eight arrays) in L lanes, and their gradients, summed in double. */
-typedef union {
-    struct { REAL *w_in, *w_rec, *b_h, *w_out, *b_out, *decay, *gain, *offset; };
-    REAL *p[N_PARAMS];
-} FN(Weights);
-
-typedef union {
-    struct { double *w_in, *w_rec, *b_h, *w_out, *b_out, *decay, *gain, *offset; };
-    double *p[N_PARAMS];
-} FN(Grads);
-
-/* The parameters one after the other from base, in L lanes (the five weights contiguous, for Adam). */
-static FN(Weights) FN(lay_out)(REAL *base, const Shape *n, int L) {
-    int64_t size[N_PARAMS], at = 0;
-    param_sizes(n, size);
-    FN(Weights) w;
-    for (int q = 0; q < N_PARAMS; q++, at += size[q - 1] * L) w.p[q] = base ? base + at : NULL;
-    return w;
-}
-
-static FN(Grads) FN(lay_out_grads)(double *base, const Shape *n, int L) {
-    int64_t size[N_PARAMS], at = 0;
-    param_sizes(n, size);
-    FN(Grads) g;
-    for (int q = 0; q < N_PARAMS; q++, at += size[q - 1] * L) g.p[q] = base ? base + at : NULL;
-    return g;
-}
+/* A network's parameters in L lanes, and their gradients, summed in double. */
+typedef PARAMS(REAL) FN(Weights);
+typedef PARAMS(double) FN(Grads);
 
 /* Learner e's parameters in the [E, ...] arrays of net (its one lane; NULL arrays stay NULL). */
 static FN(Weights) FN(weights_of)(const Net *net, const Shape *n, int64_t e) {
@@ -554,7 +545,10 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
         g = take(&arena, n->units, sizeof(REAL)), gy = take(&arena, n->units, sizeof(REAL));
         gh = take(&arena, n->hidden, sizeof(REAL)), gr = take(&arena, n->recurrent, sizeof(REAL));
     }
-    const FN(Grads) a = FN(lay_out_grads)(acc, n, L);
+    int64_t at[N_PARAMS];
+    param_starts(n, L, at);
+    FN(Grads) a;
+    POINT(a, acc, at);
     for (int64_t e = 0; e < n->learners; e++) {
         const FN(Weights) w = FN(weights_of)(net, n, e), out = FN(weights_of)(&sc->grad, n, e);
         memset(acc, 0, sizeof(double) * count);
@@ -581,10 +575,14 @@ typedef struct {
 static void FN(take_work)(Arena *a, FN(Work) *wk, const Shape *n, const Train *tr, int L) {
     const int64_t MT = n->trials * n->steps, H = n->hidden, S = n->units, R = n->recurrent;
     const int64_t params = param_count(n) * L;
-    wk->w = FN(lay_out)(take(a, params, sizeof(REAL)), n, L);
-    wk->m = FN(lay_out)(take(a, params, sizeof(REAL)), n, L);
-    wk->v = FN(lay_out)(take(a, params, sizeof(REAL)), n, L);
-    wk->grad = FN(lay_out_grads)(take(a, params, sizeof(double)), n, L);
+    int64_t at[N_PARAMS];
+    param_starts(n, L, at);
+    REAL *w = take(a, params, sizeof(REAL)), *m = take(a, params, sizeof(REAL)), *v = take(a, params, sizeof(REAL));
+    double *grad = take(a, params, sizeof(double));
+    POINT(wk->w, w, at);
+    POINT(wk->m, m, at);
+    POINT(wk->v, v, at);
+    POINT(wk->grad, grad, at);
     wk->ob = take(a, MT * n->inputs * L, sizeof(REAL)), wk->nob = take(a, MT * tr->predicted * L, sizeof(REAL));
     wk->ur = take(a, MT * L, sizeof(REAL)), wk->rw = take(a, MT * L, sizeof(REAL));
     wk->mk = take(a, MT * L, sizeof(REAL)), wk->v0 = tr->value0 ? take(a, MT * L, sizeof(REAL)) : NULL;
