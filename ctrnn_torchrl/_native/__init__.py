@@ -92,12 +92,14 @@ class Rollout(ctypes.Structure):
 _KERNELS = {
     "scan_forward": (Shape, Net, Scan), "scan_backward": (Shape, Net, Scan), "train_epochs": (Shape, Net, Train, _I),
 }
-_ERRORS = {1: "could not allocate its work memory"}
+_ERRORS = {1: (MemoryError, "could not allocate its work memory")}  # kernels.c's KERNEL_NO_MEMORY
 
 
 def _check(result, func, args):
+    """ctypes' errcheck: a kernel's nonzero code raised as the error it names."""
     if result:
-        raise MemoryError(f"ctrnn_torchrl: the native kernel {func.__name__} {_ERRORS.get(result, f'failed ({result})')}.")
+        error, what = _ERRORS.get(result, (RuntimeError, f"failed with code {result}"))
+        raise error(f"ctrnn_torchrl: the native kernel {func.__name__} {what}.")
     return result
 
 

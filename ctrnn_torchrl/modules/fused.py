@@ -113,6 +113,7 @@ class _NativeScan(torch.autograd.Function):
         x, u0 = x.contiguous(), u0.contiguous()
         new = x.new_empty
         states, act = new(E, B, T, S), new(E, B, T, S)
+        # what BPTT reads of each step: the recurrent inputs, the hidden units, y, the state entering it
         saved = new(E, B, T, rec.numel()), new(E, B, T, w_in.shape[-1]), new(E, B, T, S), new(E, B, T, S)
         scan = _native.Scan(*map(_native.ptr, (x, u0, reset, active, states, act, *saved)))
         _native.kernel("scan_forward", x.dtype)(shape, _native.net(params), scan)
