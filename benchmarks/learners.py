@@ -57,11 +57,11 @@ def measure(n: int, k: int, epochs: int, updates: int) -> dict:
     config = PRESETS["default"].replace(trials_per_update=k, epochs=epochs)
     learners = BatchedLearners(list(range(n)), config, evaluate_every_update=True)
     while min(len(b) for b in learners.buffers) < config.train_trials:
-        learners.run_trial()
+        learners.update()
     wall = collect = train = evaluate = 0.0
     for _ in range(updates):
         t0 = time.perf_counter()
-        result = learners.run_trial()
+        result = learners.update()
         wall += time.perf_counter() - t0
         collect += result["collect_s"]
         train += result["train_s"]
@@ -76,7 +76,7 @@ def measure(n: int, k: int, epochs: int, updates: int) -> dict:
         indices.pop("prediction_index")
         # alive: the buffers that the pointers in args point into
         args, *alive = rollout_kernel_args(learners._kernel_env, cell, config.max_steps, learners.noise.noise.clone(),
-                                           weights, action_low=low, action_high=high, **indices)
+                                           action_low=low, action_high=high, **indices)
     lib = _native.library()
     # the rollout kernel alone, its arguments and output buffers allocated beforehand (no tensordict assembly)
     out["collect_floor"] = _best(lambda: lib.rollout(*args), 5)

@@ -1,18 +1,29 @@
-"""Marks the suite's slow tests ``slow``.
+"""The suite's fixtures and marks.
 
-``make test`` runs every test; ``make test-oldest`` (the oldest supported torchrl /
-tensordict pair, the second leg of ``.ci/run``) only the others, ``pytest -m "not slow"``.
-Slow here: the end-to-end runs of a recipe, in a subprocess or on Ray, and the PPO
-recipe's training runs (5-35 s each); the TorchRL pieces they use run in the fast
-tests too (modules, envs, losses, buffers, loggers, a PPO pipeline, the README).
-They are named here, by file or by test, so that the test files need no marks.
+The torch paths: a test run with the ``paths`` fixture runs twice, the second time marked ``torch_paths``
+with ``CTRNN_TORCHRL_NATIVE=0``: the paths a CUDA tensor or a machine without a C compiler takes
+(``_FusedScan``, the cell's loop, the loss module and ``torch.optim.Adam``, ``env.rollout``, NumPy's
+pendulum), which the native kernels replace wherever they are built. ``pytest -m torch_paths`` runs them alone.
+
+The slow tests, marked ``slow``: ``make test`` runs every test; ``make test-oldest`` (the oldest supported
+torchrl / tensordict pair, the second leg of ``.ci/run``) only the others, ``pytest -m "not slow"``.
+Slow here: the end-to-end runs of a recipe, in a subprocess or on Ray, and the PPO and SAC recipes'
+training runs (5-35 s each); the TorchRL pieces they use run in the fast tests too (modules, envs, losses,
+buffers, loggers, a PPO pipeline, the README). They are named here, by file or by test, so that the test
+files need no marks.
 """
+import warnings
+
 import pytest
+
+from ctrnn_torchrl import _native
 
 SLOW_FILES = {"test_recipe.py", "test_sweep.py"}
 SLOW_TESTS = {
     "test_play.py": {"test_play_on_the_command_line_exits_2_on_a_bad_file", "test_the_scores_are_the_balance_tests_of_the_run"},
     "test_ppo_pomdp.py": {"test_all_cores_on_pendulum_without_velocity", "test_discrete_actions_and_learnt_tau_on_cartpole"},
+    "test_sac_pomdp.py": {"test_each_core_runs_end_to_end_and_writes_its_files"},
+    "test_peers.py": {"test_the_peer_writes_the_fields_the_report_reads_beside_the_recipe"},
 }
 
 
@@ -21,3 +32,24 @@ def pytest_collection_modifyitems(items):
         name = item.path.name
         if name in SLOW_FILES or getattr(item, "originalname", item.name) in SLOW_TESTS.get(name, ()):
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(params=["native", pytest.param("torch", marks=pytest.mark.torch_paths)])
+def paths(request) -> str:
+    """``"native"``, then ``"torch"`` (native kernels off)."""
+    return request.param
+
+
+@pytest.fixture(autouse=True)
+def _torch_paths(request, monkeypatch):
+    """For a test marked ``torch_paths``: ``CTRNN_TORCHRL_NATIVE=0`` and the kernels unloaded while it runs."""
+    if request.node.get_closest_marker("torch_paths") is None:
+        yield
+        return
+    monkeypatch.setenv("CTRNN_TORCHRL_NATIVE", "0")
+    monkeypatch.setattr(_native, "_tried", False)  # library() reads the switch again (and says so once)
+    monkeypatch.setattr(_native, "_lib", None)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "ctrnn_torchrl: CTRNN_TORCHRL_NATIVE=0")
+        assert not _native.available()
+        yield

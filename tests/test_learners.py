@@ -20,9 +20,10 @@ SMALL = LearnerConfig(epochs=3, train_trials=4, sigma_decay_trials=5)
 
 
 def _returns(learners, trials):
-    return torch.stack([learners.run_trial()["returns"] for _ in range(trials)], -1)
+    return torch.stack([learners.update()["returns"] for _ in range(trials)], -1)
 
 
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_learner_k_of_a_batch_equals_a_single_run():
     settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2,
                                    "sigma_decay_trials": 3},
@@ -39,69 +40,48 @@ def test_learning_changes_the_policy_and_the_database_fills():
     first = learners.params.clone()
     result = None
     for _ in range(4):
-        result = learners.run_trial()
+        result = learners.update()
     assert len(learners.buffers[0]) >= 1
     assert (learners.params["w_out"] - first["w_out"]).abs().max() > 1e-3
     assert result["rollout"].shape == (1, 120)
     assert learners.buffers[0].trials_offered == 4
+    assert BatchedLearners.run_trial is BatchedLearners.update  # the earlier name stays
 
 
 def test_learning_rate_decays_to_lr_end_then_stays():
     learners = BatchedLearners([0], SMALL.replace(lr=0.01, lr_end=0.002, lr_decay_trials=4))
     lrs = []
     for _ in range(6):
-        learners.run_trial()
+        learners.update()
         lrs.append(learners.optimizer.param_groups[0]["lr"])
     assert lrs == pytest.approx([0.008, 0.006, 0.004, 0.002, 0.002, 0.002])
     constant = BatchedLearners([0], SMALL)
-    constant.run_trial()
+    constant.update()
     assert constant.optimizer.param_groups[0]["lr"] == pytest.approx(SMALL.lr)
 
 
 def test_policy_of_one_learner_replays_its_noise_free_trial():
     learners = BatchedLearners([0, 1], SMALL)
     for _ in range(3):
-        learners.run_trial()
+        learners.update()
     expected = learners.evaluate()[1].get(("next", "reward"))
     policy = learners.policy_of(1)
     env = make_swingup_env()
     env.append_transform(policy[0].make_tensordict_primer())
     rollout = env.rollout(120, policy, break_when_any_done=False)
     torch.testing.assert_close(rollout.get(("next", "reward")), expected, atol=1e-4, rtol=0)
-    learners.run_trial()  # a copy: further training leaves it alone
+    learners.update()  # a copy: further training leaves it alone
     torch.testing.assert_close(env.rollout(120, policy, break_when_any_done=False).get(("next", "reward")), expected,
                                atol=1e-4, rtol=0)
     with pytest.raises(IndexError, match="learner index 2"):
         learners.policy_of(2)
 
 
-def test_reward_power_shapes_what_is_learnt_not_what_is_reported():
-    learners = BatchedLearners([0, 1], SMALL, [{}, {"reward_power": 3.0}])
-    result = learners.run_trial()
-    rollout = result["rollout"]
-    reward, shaped = rollout.get(("next", "reward")), rollout.get(("next", "train_reward"))
-    torch.testing.assert_close(shaped[0], reward[0])
-    torch.testing.assert_close(shaped[1], reward[1] ** 3)  # no over-rotation in a first trial
-    assert result["returns"][1] == pytest.approx(float(reward[1].sum()), rel=1e-5)
-    stored = learners.buffers[1].all_trials()
-    assert stored["total_reward"][0, 0, 0] == pytest.approx(float((reward[1] ** 3).sum()), rel=1e-5)
-
-
-def test_train_latest_adds_the_trial_just_collected():
-    learners = BatchedLearners([0, 1], SMALL.replace(train_latest=True))
-    for _ in range(6):
-        result = learners.run_trial()
-    batch = learners._training_batch(result["rollout"])
-    assert batch.shape == (2, min(SMALL.train_trials, max(map(len, learners.buffers))) + 1, 120)
-    last = [len(b) if len(b) < SMALL.train_trials else SMALL.train_trials for b in learners.buffers]
-    for k in range(2):
-        torch.testing.assert_close(batch[k, last[k]]["action"], result["rollout"][k]["action"])
-
-
+@pytest.mark.usefixtures("paths")  # and on the torch paths
 def test_trials_per_update_runs_k_trials_per_learner_then_trains_once():
     learners = BatchedLearners([0, 1], SMALL.replace(trials_per_update=3, lr_end=0.004, lr_decay_trials=6))
     first = learners.params.clone()
-    result = learners.run_trial()
+    result = learners.update()
     assert learners.trial == 3
     assert result["returns"].shape == result["stored"].shape == result["holds"].shape == (2, 3)
     assert result["rollout"].shape == (2, 3, 120)
@@ -157,7 +137,7 @@ def test_summary_has_a_row_per_setting_of_a_sweep(tmp_path):
     records = [LearnerRecord(f"seed{s}_phi{o['phi']}", s, c) for s, o, c in
                zip(seeds * 2, [o for o in settings for _ in seeds], learners.configs)]
     for trial in range(2):
-        result = learners.run_trial()
+        result = learners.update()
         evaluation = learners.evaluate()
         for k, rec in enumerate(records):
             rec.record(trial, result, k, 1.0, collect_s=0.1, train_s=0.1)
@@ -186,7 +166,7 @@ def test_config_is_frozen_and_checks_every_field():
                        ({"sigma_end": float("nan")}, "sigma_end"), ({"sigma_start": -1.0}, "sigma_start"),
                        ({"train_on": "worst"}, "train_on must be one of"), ({"learn_tau": 1}, "learn_tau must be True"),
                        ({"tau": [5.0, -1.0]}, "tau must be"), ({"threshold_window": 0}, "threshold_window"),
-                       ({"gate_lambda": 1.5}, "gate_lambda")]:
+                       ({"train_on": "best_recent"}, "train_on must be one of")]:
         with pytest.raises(ValueError, match=match):
             LearnerConfig(**bad)
         with pytest.raises(ValueError, match=match):
@@ -196,14 +176,14 @@ def test_config_is_frozen_and_checks_every_field():
 def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
     """Batch invariance: native rollouts and BPTT compute each learner alone (torch.equal, not allclose)."""
     config = LearnerConfig(epochs=3, train_trials=4, trials_per_update=3, sigma_decay_trials=9, lr_end=0.004,
-                           lr_decay_trials=12, gate_lambda=0.5)
+                           lr_decay_trials=12)
     settings = [{"phi": 20.0}, {"phi": 80.0, "sigma_start": 0.3, "tau": [5, 1, 1, 5, 5, 5], "train_trials": 2},
-                {"phi": 50.0, "tau_value": 5.0, "reward_power": 2.0}]
+                {"phi": 50.0, "tau_value": 5.0, "sigma_end": 0.01}]
     batched = BatchedLearners([0, 1, 2], config, settings)
     alone = BatchedLearners([1], config, settings[1:2])
     assert batched.native and alone.native
     for _ in range(6):
-        a, b = batched.run_trial(), alone.run_trial()
+        a, b = batched.update(), alone.update()
         assert torch.equal(a["returns"][1], b["returns"][0])
         assert torch.equal(a["rollout"][1].get("action"), b["rollout"][0].get("action"))
     for key, value in batched.params.items(True, True):
@@ -211,13 +191,12 @@ def test_learner_k_of_a_batch_computes_bit_for_bit_what_it_computes_alone():
     assert torch.equal(batched.evaluate()[1].get("action"), alone.evaluate()[0].get("action"))
 
 
-@pytest.mark.parametrize("change", [{"keep_balance": True}, {"keep_best_margin": 1.0}])
-def test_the_balance_tests_need_an_env_with_the_true_angle(change):
+def test_the_balance_test_needs_an_env_with_the_true_angle():
     from ctrnn_torchrl.envs import make_gym_env
 
     def factory(batch):
         return make_gym_env("Pendulum-v1", batch, hide=[2], seeds=0)
 
-    with pytest.raises(ValueError, match=rf"{next(iter(change))}.*\('truth', 'theta'\)"):
-        BatchedLearners([0], LearnerConfig(max_steps=200, **change), env_factory=factory)
+    with pytest.raises(ValueError, match=r"keep_balance.*\('truth', 'theta'\)"):
+        BatchedLearners([0], LearnerConfig(max_steps=200, keep_balance=True), env_factory=factory)
     BatchedLearners([0], LearnerConfig(max_steps=200), env_factory=factory)  # without them it runs

@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import os
 import time
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
@@ -17,34 +18,48 @@ from .. import _native
 from ..analysis.metrics import is_balanced, is_hold, trial_mask
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env, swingup_env_kwargs
+from ..envs.native import cell_weights, native_rollout, rollout_layout, swingup_kernel_env
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
-from ..modules.fused import discounted_reverse_cumsum
 from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
-from ..envs.native import cell_weights, native_rollout, rollout_layout, swingup_kernel_env
 
-__all__ = ["BatchedLearners"]
-
-# The reward the learners train on: the task's (``"reward"``, what is reported) shaped by ``reward_power``.
-TRAIN_REWARD = "train_reward"
+__all__ = ["BatchedLearners", "LearnerSchedules"]
 
 # What a stored trial keeps: what the loss reads, plus the true state for the figures (where the env has it).
-TRIAL_KEYS = (
-    "observation",
-    "action",
-    "state_value",
-    "ctrnn_context",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", TRAIN_REWARD),
-    ("next", "terminated"),
-    ("next", "truth", "theta"),
-    ("next", "truth", "theta_dot"),
-)
+TRIAL_KEYS = ("observation", "action", "state_value", "ctrnn_context", ("next", "observation"), ("next", "reward"),
+              ("next", "terminated"), ("next", "truth", "theta"), ("next", "truth", "theta_dot"))
 
 # What the loss reads of a stored trial.
-LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", TRAIN_REWARD), "mask", "state_value")
+LOSS_KEYS = ("observation", ("next", "observation"), "action", ("next", "reward"), "mask", "state_value")
+
+
+@dataclass(frozen=True)
+class LearnerSchedules:
+    """The settings of the update that may differ between the learners of a batch, one value each (``[N]``).
+
+    ``phi`` and ``tau_value`` go to the loss (Eqs. 5, 13); the exploration
+    noise's std falls linearly from ``sigma_start`` to ``sigma_end`` over
+    ``sigma_decay_trials`` trials (:meth:`sigma`). The learning rate's
+    schedule is shared (``BatchedLearners.scheduler``).
+    """
+
+    phi: torch.Tensor
+    tau_value: torch.Tensor
+    sigma_start: torch.Tensor
+    sigma_end: torch.Tensor
+    sigma_decay_trials: torch.Tensor
+
+    @classmethod
+    def of(cls, configs: Sequence[LearnerConfig]) -> "LearnerSchedules":
+        """Each learner's values, read from its config."""
+        return cls(*(torch.tensor([getattr(c, f.name) for c in configs], dtype=torch.float32)
+                     for f in dataclasses.fields(cls)))
+
+    def sigma(self, trial: int) -> torch.Tensor:
+        """Each learner's exploration std (output units) at ``trial``."""
+        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
+        return self.sigma_start + frac * (self.sigma_end - self.sigma_start)
 
 
 class BatchedLearners:
@@ -85,10 +100,12 @@ class BatchedLearners:
 
     Examples:
         >>> learners = BatchedLearners([0, 1], LearnerConfig(epochs=2))
-        >>> result = learners.run_trial()
+        >>> result = learners.update()
         >>> result["returns"].shape
         torch.Size([2])
     """
+
+    _WEIGHTS = ("w_in", "w_rec", "b_hidden", "w_out", "b_out")
 
     def __init__(
         self,
@@ -100,143 +117,144 @@ class BatchedLearners:
         native: bool = True,
         evaluate_every_update: bool = False,
     ) -> None:
-        config = config or LearnerConfig()
-        n = len(seeds)
-        if n < 1:
-            raise ValueError("need at least one seed.")
-        overrides = list(overrides) if overrides is not None else [{} for _ in seeds]
-        if len(overrides) != n:
-            raise ValueError(f"need one override dict per seed ({n}), got {len(overrides)}.")
-        for o in overrides:
-            bad = set(o) - set(PER_LEARNER)
-            if bad:
-                raise ValueError(f"only {PER_LEARNER} may differ per learner, got {sorted(bad)}.")
-        self.seeds = [int(s) for s in seeds]
-        self.config = config
-        self.configs = [config.replace(**o) for o in overrides]
-        self.n = n
+        self.config = config = config or LearnerConfig()
+        self.configs = _learner_configs(seeds, config, overrides)
+        self.seeds, self.n = [int(s) for s in seeds], len(self.configs)
         self.trials_per_update = config.trials_per_update
         self.trial = 0  # trials collected per learner
+        self.evaluate_every_update = evaluate_every_update
+        self.schedules = LearnerSchedules.of(self.configs)
+        obs_size = self._make_env(env_factory)
+        self._make_networks(obs_size)
+        self._kernel_env = swingup_kernel_env(self.env) if native and _native.available() else None
+        self.native = self._kernel_env is not None
+        self._eval_envs: dict[int, EnvBase] = {}
+        self._kept: list | None = None  # keep_balance: each learner's last balanced (params, Adam moments, trial)
+        self._make_loss_and_optimizer()
+        self.buffers = [
+            ConsolidationReplayBuffer(capacity=config.capacity, ratio=config.threshold_ratio,
+                                      window=config.threshold_window, max_steps=config.max_steps)
+            for _ in range(self.n)
+        ]
+        # Noise streams apart from the weight initialisation, one per learner.
+        self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
+        self.native_train = self._native_train_ok()
 
-        def per(name):
-            return torch.tensor([getattr(c, name) for c in self.configs], dtype=torch.float32)
+    # ------------------------------------------------------------------ construction
 
+    def _make_env(self, env_factory) -> int:
+        """The env of ``N`` (``N x K``) tasks, checked; returns the observation's size."""
         self._default_env = env_factory is None
         if env_factory is None:
-            env_factory = functools.partial(
-                make_swingup_env, max_steps=config.max_steps, **swingup_env_kwargs(config),
-            )
+            env_factory = functools.partial(make_swingup_env, max_steps=self.config.max_steps,
+                                            **swingup_env_kwargs(self.config))
         self._env_factory = env_factory
-        batch = (n,) if self.trials_per_update == 1 else (n, self.trials_per_update)
+        batch = (self.n,) if self.trials_per_update == 1 else (self.n, self.trials_per_update)
         self.env = env_factory(batch[0] if len(batch) == 1 else batch)
         if self.env.batch_size != batch:
             raise ValueError(f"env_factory must return an env of batch size {batch}, got {tuple(self.env.batch_size)}.")
-        obs_size = self.env.observation_spec["observation"].shape[-1]
         spec = self.env.action_spec
         if spec.shape[-1:] != (1,):
             raise ValueError(f"the learners drive a one-dimensional action, the env's is of shape {tuple(spec.shape)}.")
-        low, high = float(spec.space.low.min()), float(spec.space.high.max())
-        self.action_range = (low, high)
-        needs_truth = [name for name, on in (("keep_balance", config.keep_balance),
-                                             ("keep_best_margin", config.keep_best_margin is not None),
-                                             ("evaluate_every_update", evaluate_every_update)) if on]
+        self.action_range = (float(spec.space.low.min()), float(spec.space.high.max()))
+        needs_truth = [name for name, on in (("keep_balance", self.config.keep_balance),
+                                             ("evaluate_every_update", self.evaluate_every_update)) if on]
         if needs_truth and ("truth", "theta") not in self.env.observation_spec.keys(True, True):
             raise ValueError(
                 f"{', '.join(needs_truth)} test(s) the noise-free balance, which reads the true angle "
                 "('truth', 'theta'): the env has none (a swing-up env from make_swingup_env has it); "
-                "set keep_balance=False, keep_best_margin=None."
+                "set keep_balance=False."
             )
+        return self.env.observation_spec["observation"].shape[-1]
+
+    def _make_networks(self, obs_size: int) -> None:
+        """Each learner's CTRNN (its seed's weights), stacked; the policy with its noise, and without."""
         # Output units: the predicted observation, then V, then U (Sec. 2.3); V and U are fed back.
-        value_index, action_index = obs_size, obs_size + 1
+        self._units = {"value_index": obs_size, "action_index": obs_size + 1}
         modules = []
         for seed, cfg in zip(self.seeds, self.configs):
             torch.manual_seed(seed)
-            modules.append(
-                CTRNNModule(
-                    obs_size, cfg.hidden_size, cfg.context_size, obs_size + 2, tau=cfg.unit_tau(obs_size),
-                    learn_tau=cfg.learn_tau, psi=cfg.psi, feedback=(value_index, action_index),
-                )
-            )
+            modules.append(CTRNNModule(obs_size, cfg.hidden_size, cfg.context_size, obs_size + 2,
+                                       tau=cfg.unit_tau(obs_size), learn_tau=cfg.learn_tau, psi=cfg.psi,
+                                       feedback=tuple(self._units.values())))
         self.params = TensorDict.from_modules(*[m.cell for m in modules], as_module=True)
         self.module = modules[0]
-        self.noise = TrialOUNoise(config.max_steps, batch, correlation_steps=config.noise_correlation, low=low, high=high)
-        head = ActorCriticHead(0, value_index, action_index, prediction_size=obs_size, low=low, high=high)
+        low, high = self.action_range
+        batch = tuple(self.env.batch_size)
+        self.noise = TrialOUNoise(self.config.max_steps, batch, correlation_steps=self.config.noise_correlation,
+                                  low=low, high=high)
+        head = ActorCriticHead(0, *self._units.values(), prediction_size=obs_size, low=low, high=high)
         self.policy = TensorDictSequential(self.module, head, self.noise)
         self._noise_free_policy = TensorDictSequential(self.module, head)
         self.env.append_transform(self.module.make_tensordict_primer())
-        self._kernel_env = swingup_kernel_env(self.env) if native and _native.available() else None
-        self.native = self._kernel_env is not None
-        self._eval_envs: dict[int, EnvBase] = {}
-        self.evaluate_every_update = evaluate_every_update
-        self._kept: list | None = None  # keep_balance: each learner's last balanced (params, Adam moments, trial)
+
+    def _make_loss_and_optimizer(self) -> None:
+        """The loss of Eqs. 12-13 over the stacked weights, Adam, and the learning rate's schedule."""
+        config = self.config
+        low, high = self.action_range
         self.loss = CTRNNActorCriticLoss(
-            self.module,
-            phi=per("phi"),
-            tau_value=per("tau_value"),
-            gate_lambda=per("gate_lambda"),
-            gate_normalize=config.gate_normalize,
-            action_low=low,
-            action_high=high,
-            prediction_coeff=config.prediction_coeff,
-            value_coeff=config.value_coeff,
-            action_coeff=config.action_coeff,
-            recompute_targets=config.recompute_targets,
-            prediction_index=0,
-            value_index=value_index,
-            action_index=action_index,
-            ensemble_params=self.params,
-            fused=True,
+            self.module, phi=self.schedules.phi, tau_value=self.schedules.tau_value, action_low=low,
+            action_high=high, prediction_coeff=config.prediction_coeff, value_coeff=config.value_coeff,
+            action_coeff=config.action_coeff, recompute_targets=config.recompute_targets, prediction_index=0,
+            **self._units, ensemble_params=self.params, fused=True,
         )
-        self.loss.set_keys(reward=TRAIN_REWARD)
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
         # Stepped once a trial; a constant factor 1 unless lr_end is set.
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
             self.optimizer, start_factor=1.0, end_factor=(config.lr_end or config.lr) / config.lr,
             total_iters=config.lr_decay_trials,
         )
-        self.buffers = [
-            ConsolidationReplayBuffer(
-                capacity=config.capacity, ratio=config.threshold_ratio, window=config.threshold_window,
-                max_steps=config.max_steps, reward_key=("next", TRAIN_REWARD),
-            )
-            for _ in range(n)
-        ]
-        # Noise streams apart from the weight initialisation, one per learner.
-        self.generators = [torch.Generator().manual_seed(10_000_019 + s) for s in self.seeds]
-        self.native_train = self._native_train_ok()
-        self.sigma_start, self.sigma_end = per("sigma_start"), per("sigma_end")
-        self.sigma_decay_trials = per("sigma_decay_trials")
-        self.sigma_after_hold = torch.tensor(
-            [float("nan") if c.sigma_after_hold is None else c.sigma_after_hold for c in self.configs]
+
+    def _native_train_ok(self) -> bool:
+        """Whether the native kernels can run the epochs: plain Adam on the five weights, the fused loss."""
+        group = self.optimizer.param_groups[0]
+        plain_adam = (
+            type(self.optimizer) is torch.optim.Adam and len(self.optimizer.param_groups) == 1
+            and group["weight_decay"] == 0 and not group["amsgrad"] and not group["maximize"]
+            and not group.get("capturable", False)
         )
-        self.held = torch.zeros(n, dtype=torch.bool)  # which learners have had a noisy hold
-        self.sigma_spread = per("sigma_spread")
-        self.sde_start = per("sde_noise")
-        self.sde_end = torch.tensor([c.sde_noise if c.sde_noise_end is None else c.sde_noise_end for c in self.configs])
-        self.param_start = per("param_noise")
-        self.param_end = torch.tensor(
-            [c.param_noise if c.param_noise_end is None else c.param_noise_end for c in self.configs]
-        )
-        self.reward_power = per("reward_power")
+        trainable = {k for k, v in self.params.items(True, True) if isinstance(v, torch.nn.Parameter)}
+        return self.native and plain_adam and trainable == set(self._WEIGHTS) and self.loss.fused
+
+    # ------------------------------------------------------------------ one update
+
+    def update(self) -> dict:
+        """One update of every learner: collect K trials, offer them to its database in turn, train once.
+
+        Returns the trials' ``returns``, ``stored`` and ``holds`` (``[N]``, or
+        ``[N, K]`` with ``trials_per_update`` K > 1), the ``rollout``, the
+        ``losses``, the seconds spent (``collect_s``, ``train_s``) and, with
+        ``evaluate_every_update`` or ``keep_balance``, each network's noise-free
+        ``evaluation``, whether it is ``balanced``, and ``eval_s``. :attr:`trial`
+        advances by K; the noise and learning-rate schedules count trials.
+        """
+        t0 = time.perf_counter()
+        rollout = self.collect(self.sigma(self.trial))
+        stored = self._offer(rollout)
+        t1 = time.perf_counter()
+        losses = self.train()
+        for _ in range(self.trials_per_update):
+            self.scheduler.step()
+        t2 = time.perf_counter()
+        self.trial += self.trials_per_update
+        reward, mask = rollout.get(("next", "reward")).squeeze(-1), rollout.get("mask")
+        holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
+        out = {"returns": (reward * mask).sum(-1), "stored": stored, "holds": holds, "rollout": rollout,
+               "losses": losses, "collect_s": t1 - t0, "train_s": t2 - t1}
+        if self.evaluate_every_update or self.config.keep_balance:
+            t3 = time.perf_counter()
+            evaluation = self.evaluate()
+            balanced = self.balanced(evaluation)
+            if self.config.keep_balance:
+                evaluation, balanced = self._keep_balance(evaluation, balanced)
+            out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
+        return out
+
+    run_trial = update  # the name of earlier versions
 
     def sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's exploration std (output units) at ``trial``.
-
-        The linear schedule from ``sigma_start`` to ``sigma_end``; with
-        ``sigma_after_hold`` set, a learner that has had a noisy hold explores
-        with at most that std from then on.
-        """
-        return self._after_hold(self._on_schedule(self.sigma_start, self.sigma_end, trial))
-
-    def _on_schedule(self, start: torch.Tensor, end: torch.Tensor, trial: int) -> torch.Tensor:
-        """``start`` -> ``end`` linearly over each learner's ``sigma_decay_trials``, then ``end``."""
-        frac = (trial / self.sigma_decay_trials).clamp(max=1.0)
-        return start + frac * (end - start)
-
-    def _after_hold(self, value: torch.Tensor) -> torch.Tensor:
-        """``value`` capped at ``sigma_after_hold`` for the learners that have had a noisy hold (where it is set)."""
-        capped = self.held & ~torch.isnan(self.sigma_after_hold)
-        return torch.where(capped, torch.minimum(value, torch.nan_to_num(self.sigma_after_hold, nan=0.0)), value)
+        """Each learner's exploration std (output units) at ``trial`` (:class:`LearnerSchedules`)."""
+        return self.schedules.sigma(trial)
 
     @torch.no_grad()
     def collect(self, sigma: torch.Tensor | float) -> TensorDictBase:
@@ -245,112 +263,47 @@ class BatchedLearners:
         Returns the trials ``[N, T]`` (``[N, K, T]``) with a ``"mask"`` key.
         """
         low, high = self.action_range
-        sigma = torch.as_tensor(sigma, dtype=torch.float32)
-        if self.trials_per_update > 1 and bool((self.sigma_spread != 1).any()):
-            # sigma_spread: the K trials of an update explore at geometrically spaced stds around sigma
-            k = self.trials_per_update
-            steps = torch.linspace(-0.5, 0.5, k)
-            sigma = sigma.reshape(-1, 1).expand(self.n, k) * self.sigma_spread.view(-1, 1) ** steps.view(1, -1)
-        self.noise.resample(sigma * (high - low), self.generators)  # output -> action units
-        weights = None
-        param_sigma = self.param_sigma(self.trial)
-        if bool((param_sigma > 0).any()):
-            if not self.native:
-                raise RuntimeError("param_noise needs the native rollout (the swing-up env and a C compiler).")
-            weights = self._perturbed_weights(param_sigma)
-        sde = None
-        sde_sigma = self.sde_sigma(self.trial)
-        if bool((sde_sigma > 0).any()):
-            if not self.native:
-                raise RuntimeError("sde_noise needs the native rollout (the swing-up env and a C compiler).")
-            h = self.module.cell.hidden_size
-            k = self.trials_per_update
-            w = torch.stack([torch.randn(k, h, generator=g) for g in self.generators])  # after the action noise
-            sde = w * (sde_sigma * (high - low) * 2.0 / h**0.5).view(-1, 1, 1)
-        rollout = self._rollout(self.env, self._kernel_env, self.config.max_steps, self.policy, self.noise.noise,
-                                weights=weights, sde=sde)
+        self.noise.resample(torch.as_tensor(sigma, dtype=torch.float32) * (high - low), self.generators)
+        rollout = self._rollout(self.env, self._kernel_env, self.config.max_steps, self.policy, self.noise.noise)
         return self._trials(rollout)
 
-    def param_sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's std of the per-trial weight perturbation (``param_noise``) at ``trial``."""
-        return self._on_schedule(self.param_start, self.param_end, trial)
+    def _offer(self, trials: TensorDictBase) -> torch.Tensor:
+        """Each learner's trials to its database in turn (Sec. 2.4); which were stored, shaped as the returns."""
+        stored = torch.zeros(trials.shape[:-1], dtype=torch.bool)
+        for k, buf in enumerate(self.buffers):
+            buf.extend(trials[k : k + 1] if self.trials_per_update == 1 else trials[k])
+            stored[k] = buf.last_stored.reshape(stored[k].shape)
+        return stored
 
-    def _perturbed_weights(self, param_sigma: torch.Tensor) -> list[torch.Tensor]:
-        """One perturbed copy of each learner's network per trial, ``[N * K, ...]`` (state-dependent exploration).
+    def train(self) -> dict:
+        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials.
 
-        Learner ``k``'s perturbations come from its own generator, after its action noise.
+        Where the native kernels are built (and ``learn_tau`` is off), the
+        epochs run as one native call per update: the loss of
+        :class:`~ctrnn_torchrl.objectives.CTRNNActorCriticLoss` (the same
+        terms, the same gradients to float rounding: ``tests/test_fused.py``)
+        and :class:`torch.optim.Adam`'s update, whose state it keeps in
+        ``self.optimizer``. Otherwise the loss module and the optimizer run
+        once an epoch.
         """
-        with self.params.to_module(self.module.cell):
-            base = cell_weights(self.module.cell)
-        k = self.trials_per_update
-        scope = self.config.param_noise_scope
-        action = self._indices["action_index"]
-        out = []
-        for i, w in enumerate(base):
-            w = w.unsqueeze(1).expand(self.n, k, *w.shape[1:]).clone()  # [N, K, ...]
-            if i < 5 and (scope == "all" or (i >= 3)):
-                eps = torch.stack([torch.randn(k, *w.shape[2:], generator=g) for g in self.generators])
-                eps = eps * param_sigma.view(-1, *[1] * (eps.dim() - 1))
-                if scope == "action":
-                    keep = torch.zeros(w.shape[-1], dtype=eps.dtype)
-                    keep[action] = 1.0
-                    eps = eps * keep
-                w = w + eps
-            out.append(w.reshape(self.n * k, *w.shape[2:]).contiguous())
-        return out
+        batch = self._training_batch()
+        if self.native_train:
+            params = [self.params.get(name) for name in self._WEIGHTS]
+            with self.params.to_module(self.module.cell):
+                coef = cell_weights(self.module.cell)[5:]
+            return native_train_epochs(self.loss, params, coef, batch, self.optimizer, self.config.epochs)
+        for _ in range(self.config.epochs):
+            out = self.loss(batch)
+            total = out["loss_prediction"] + out["loss_value"] + out["loss_action"]
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
+        return {k: float(v.detach()) for k, v in out.items()}
 
-    def sde_sigma(self, trial: int) -> torch.Tensor:
-        """Each learner's state-dependent exploration scale (``sde_noise``) at ``trial``, on the sigma schedule."""
-        return self._after_hold(self._on_schedule(self.sde_start, self.sde_end, trial))
-
-    @property
-    def _indices(self) -> dict:
-        """The output units the head reads (``value_index``, ``action_index``, ``prediction_index``)."""
-        return rollout_layout(self.module, self.policy[1])[1]
-
-    def _rollout(self, env, spec, steps, policy, noise, weights=None, sde=None) -> TensorDictBase:
-        """``env.rollout(steps, policy)`` with every learner's network, or the same in one native call."""
-        with self.params.to_module(self.module.cell):
-            if spec is not None:
-                low, high = self.action_range
-                keys, indices = rollout_layout(self.module, self.policy[1])
-                return native_rollout(spec, self.module.cell, steps, noise, weights, sde, action_low=low,
-                                      action_high=high, keys=keys, **indices)
-            return env.rollout(steps, policy, break_when_any_done=False)
-
-    def _trials(self, rollout: TensorDictBase) -> TensorDictBase:
-        """A rollout as stored trials: the reward trained on, the kept keys, the mask, the failure penalty."""
-        reward = rollout.get(("next", "reward"))
-        power = self.reward_power.view(-1, *[1] * (reward.dim() - 1))
-        rollout.set(("next", TRAIN_REWARD), torch.where(power == 1, reward, reward.clamp(min=0) ** power))
-        rollout = rollout.select(*TRIAL_KEYS, strict=False)
-        rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
-        steps = self.config.failure_penalty_steps
-        for key in ("reward", TRAIN_REWARD) if steps else ():
-            rollout = apply_failure_penalty(rollout, steps=steps, reward_key=("next", key))  # Sec. 3
-        return rollout
-
-    def _own(self, trials: TensorDictBase, k: int) -> TensorDictBase:
-        """Learner ``k``'s trials of a :meth:`collect` result, as a batch of trials ``[K, T]``."""
-        return trials[k : k + 1] if self.trials_per_update == 1 else trials[k]
-
-    def _training_batch(self, latest: TensorDictBase | None = None) -> TensorDictBase:
-        """Each learner's chosen stored trials (and ``latest``), padded (mask false) to one width: ``[N, M, T]``."""
-        parts = []
-        for k, (buf, cfg) in enumerate(zip(self.buffers, self.configs)):
-            if cfg.train_on == "best":
-                chosen = buf.best(cfg.train_trials)
-            elif cfg.train_on == "best_recent":  # the best of the trials offered in the database's window
-                chosen = buf.best(cfg.train_trials, since=buf.trials_offered - (cfg.threshold_window or 100))
-            else:
-                chosen = buf.recent(cfg.train_trials)
-            chosen = chosen.select(*LOSS_KEYS)
-            if latest is not None:
-                own = self._own(latest, k).select(*LOSS_KEYS, "gate_input", strict=False)
-                if "gate_input" in own.keys():
-                    chosen.set("gate_input", torch.full(chosen.shape, float("nan")))
-                chosen = torch.cat([chosen, own], 0)
-            parts.append(chosen)
+    def _training_batch(self) -> TensorDictBase:
+        """Each learner's chosen stored trials, padded (mask false) to one width: ``[N, M, T]``."""
+        parts = [(buf.best(cfg.train_trials) if cfg.train_on == "best" else buf.recent(cfg.train_trials))
+                 .select(*LOSS_KEYS) for buf, cfg in zip(self.buffers, self.configs)]
         width = max(p.shape[0] for p in parts)
         padded = []
         for p in parts:
@@ -361,165 +314,7 @@ class BatchedLearners:
             padded.append(p)
         return torch.stack(padded, 0)
 
-    def train(self, latest: TensorDictBase | None = None) -> dict:
-        """``epochs`` Adam steps of BPTT on each learner's chosen stored trials (and its ``latest`` one).
-
-        Where the native kernels are built (and ``learn_tau`` is off), the
-        epochs run as one native call per update: the loss of
-        :class:`~ctrnn_torchrl.objectives.CTRNNActorCriticLoss` (the same
-        terms, the same gradients to float rounding: ``tests/test_fused.py``)
-        and :class:`torch.optim.Adam`'s update, whose state it keeps in
-        ``self.optimizer``. Otherwise the loss module and the optimizer run
-        once an epoch.
-        """
-        batch = self._training_batch(latest)
-        if self.native_train:
-            return self._train_native(batch)
-        for _ in range(self.config.epochs):
-            out = self.loss(batch)
-            total = out["loss_prediction"] + out["loss_value"] + out["loss_action"]
-            self.optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            self.optimizer.step()
-        return {k: float(v.detach()) for k, v in out.items()}
-
-    _WEIGHTS = ("w_in", "w_rec", "b_hidden", "w_out", "b_out")
-
-    def _native_train_ok(self) -> bool:
-        group = self.optimizer.param_groups[0]
-        plain_adam = (
-            type(self.optimizer) is torch.optim.Adam and len(self.optimizer.param_groups) == 1
-            and group["weight_decay"] == 0 and not group["amsgrad"] and not group["maximize"]
-            and not group.get("capturable", False)
-        )
-        trainable = {k for k, v in self.params.items(True, True) if isinstance(v, torch.nn.Parameter)}
-        return self.native and plain_adam and trainable == set(self._WEIGHTS) and self.loss.fused
-
-    def _train_native(self, batch: TensorDictBase) -> dict:
-        """All epochs of one update in the native kernels (see :meth:`train`)."""
-        params = [self.params.get(name) for name in self._WEIGHTS]
-        with self.params.to_module(self.module.cell):
-            coef = cell_weights(self.module.cell)[5:]
-        return native_train_epochs(self.loss, params, coef, batch, self.optimizer, self.config.epochs)
-
-    def run_trial(self) -> dict:
-        """Collect -> penalise -> offer to the databases -> train, for every learner.
-
-        With ``trials_per_update`` K > 1, each learner collects K trials, offers
-        them to its database in turn and trains once; the per-trial results
-        (``returns``, ``stored``, ``holds``, ``rollout``) are then ``[N, K]``
-        instead of ``[N]``, and :attr:`trial` advances by K.
-        """
-        t0 = time.perf_counter()
-        rollout = self.collect(self.sigma(self.trial))
-        stored = torch.zeros(rollout.shape[:-1], dtype=torch.bool)
-        for k, buf in enumerate(self.buffers):
-            buf.extend(self._own(rollout, k))
-            stored[k] = buf.last_stored.reshape(stored[k].shape)
-        t1 = time.perf_counter()
-        latest = None
-        if self.config.train_latest:
-            latest = rollout
-            if self.config.latest_gate == "population":
-                latest = rollout.clone(False)
-                latest.set("gate_input", self._population_gate(rollout))
-            elif self.config.latest_gate == "critic_only":  # the critic (and prediction) learn them, the actor not
-                latest = rollout.clone(False)
-                latest.set("gate_input", torch.full(rollout.shape, -1e4))
-        losses = self.train(latest)
-        for _ in range(self.trials_per_update):  # the schedules count trials
-            self.scheduler.step()
-        t2 = time.perf_counter()
-        self.trial += self.trials_per_update
-        reward = rollout.get(("next", "reward")).squeeze(-1)
-        mask = rollout.get("mask")
-        returns = (reward * mask).sum(-1)
-        holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
-        self.held |= holds.reshape(self.n, -1).any(-1)
-        out = {
-            "returns": returns, "stored": stored, "holds": holds, "rollout": rollout, "losses": losses,
-            "collect_s": t1 - t0, "train_s": t2 - t1,
-        }
-        if self.evaluate_every_update or self.config.keep_balance or self.config.keep_best_margin is not None:
-            t3 = time.perf_counter()
-            evaluation = self.evaluate()
-            balanced = self.balanced(evaluation)
-            if self.config.keep_balance or self.config.keep_best_margin is not None:
-                evaluation, balanced = self._keep_balance(evaluation, balanced)
-            out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
-        return out
-
-    def _population_gate(self, rollout: TensorDictBase) -> torch.Tensor:
-        """``latest_gate="population"``: each step's gate input from the trials of the same update.
-
-        For the K trials ``[N, K, T]`` of one network, the return still to come
-        ``G[k, t]`` (discount ``1 - dt/tau_V``, the trained reward) is compared
-        with the other trials' at the same step: ``z = (G - mean_k G) / std_k G``
-        and the gate of Eq. 13 becomes ``sigma(population_phi z)`` on these
-        trials (a Monte Carlo advantage against the policy's own average, as in
-        PI2-style path-integral updates) instead of ``sigma(phi r_hat)``.
-        """
-        mask = rollout.get("mask").to(torch.float32)
-        reward = rollout.get(("next", TRAIN_REWARD)).squeeze(-1) * mask
-        discount = (1.0 - 1.0 / self.loss.tau_value.reshape(-1)).view(-1, 1).expand(reward.shape[:-1])
-        ret = discounted_reverse_cumsum(reward, discount) * mask  # [N, K, T]
-        mean = ret.mean(1, keepdim=True)
-        std = ret.std(1, keepdim=True).clamp_min(1e-6)
-        z = (ret - mean) / std
-        phi = torch.tensor([c.population_phi for c in self.configs], dtype=z.dtype).view(-1, 1, 1)
-        return torch.where(mask > 0, phi * z, torch.full_like(z, float("nan")))
-
-    @staticmethod
-    def balanced(trials: TensorDictBase) -> torch.Tensor:
-        """Which noise-free trials ``[N, T]`` are balanced (:func:`~ctrnn_torchrl.analysis.metrics.is_balanced`)."""
-        theta = trials.get(("next", "truth", "theta"), None)
-        if theta is None:
-            raise KeyError("the balance test reads the true angle ('next', 'truth', 'theta'): the env has none.")
-        return is_balanced(theta.squeeze(-1), trials.get("mask"), trials.get(("next", "terminated")).squeeze(-1))
-
-    def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor):
-        """``keep_balance`` / ``keep_best_margin``: undo an update that made a learner's noise-free trial worse.
-
-        Each learner's networks are scored by their noise-free trial: a balanced
-        one above any other, then by return. With ``keep_balance``, an update
-        that loses a learner's balance is undone; with ``keep_best_margin`` m,
-        one whose score falls more than m below the learner's best. Undone means
-        its weights and Adam moments go back to its best network (kept as a
-        copy), whose noise-free trial is reported for that update.
-        """
-        if self._kept is None:
-            self._kept = [None] * self.n
-        evaluation = evaluation.clone()
-        balanced = balanced.clone()
-        reward = evaluation.get(("next", "reward")).squeeze(-1)
-        score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * balanced.to(reward.dtype)
-        margin = self.config.keep_best_margin
-        state = self.optimizer.state
-        named = [(key, p) for key, p in self.params.items(True, True) if isinstance(p, torch.nn.Parameter)]
-        for k in range(self.n):
-            kept = self._kept[k]
-            best = kept["score"] if kept is not None else -float("inf")
-            worse = kept is not None and (
-                (self.config.keep_balance and kept["balanced"] and not balanced[k])
-                or (margin is not None and float(score[k]) < best - margin)
-            )
-            if worse:
-                with torch.no_grad():
-                    self.params[k].update_(kept["params"])
-                    for key, p in named:
-                        for name in state.get(p, {}):
-                            if (key, name) in kept["moments"]:
-                                state[p][name][k].copy_(kept["moments"][(key, name)])
-                evaluation[k] = kept["trial"]
-                balanced[k] = kept["balanced"]
-            elif float(score[k]) >= best or (self.config.keep_balance and balanced[k] and margin is None):
-                moments = {
-                    (key, name): v[k].clone()
-                    for key, p in named for name, v in state.get(p, {}).items() if torch.is_tensor(v) and v.dim()
-                }
-                self._kept[k] = {"params": self.params[k].detach().clone(), "moments": moments,
-                                 "trial": evaluation[k].clone(), "score": float(score[k]), "balanced": bool(balanced[k])}
-        return evaluation, balanced
+    # ------------------------------------------------------------------ noise-free trials and the balance
 
     @torch.no_grad()
     def evaluate(self, steps: int | None = None) -> TensorDictBase:
@@ -533,15 +328,11 @@ class BatchedLearners:
         steps = self.config.max_steps if steps is None else int(steps)
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}.")
-        spec = None
         if self.native:
             spec = {**self._kernel_env, "batch_size": (self.n,), "max_steps": steps}
-            noise = torch.zeros(self.n, 1)
-            env = None
+            rollout = self._rollout(None, spec, steps, self._noise_free_policy, torch.zeros(self.n, 1))
         else:
-            env = self._eval_env(steps)
-            noise = None
-        rollout = self._rollout(env, spec, steps, self._noise_free_policy, noise)
+            rollout = self._rollout(self._eval_env(steps), None, steps, self._noise_free_policy, None)
         return self._trials(rollout)
 
     def _eval_env(self, steps: int) -> EnvBase:
@@ -560,6 +351,77 @@ class BatchedLearners:
             self._eval_envs[steps] = env
         return self._eval_envs[steps]
 
+    def _rollout(self, env, spec, steps, policy, noise) -> TensorDictBase:
+        """``env.rollout(steps, policy)`` with every learner's network, or the same in one native call."""
+        with self.params.to_module(self.module.cell):
+            if spec is not None:
+                low, high = self.action_range
+                keys, units = rollout_layout(self.module, self.policy[1])
+                return native_rollout(spec, self.module.cell, steps, noise, action_low=low, action_high=high,
+                                      keys=keys, **units)
+            return env.rollout(steps, policy, break_when_any_done=False)
+
+    def _trials(self, rollout: TensorDictBase) -> TensorDictBase:
+        """A rollout as stored trials: the kept keys, the mask, the failure penalty (Sec. 3)."""
+        rollout = rollout.select(*TRIAL_KEYS, strict=False)
+        rollout.set("mask", trial_mask(rollout.get(("next", "terminated")).squeeze(-1)))
+        if self.config.failure_penalty_steps:
+            rollout = apply_failure_penalty(rollout, steps=self.config.failure_penalty_steps)
+        return rollout
+
+    @staticmethod
+    def balanced(trials: TensorDictBase) -> torch.Tensor:
+        """Which noise-free trials ``[N, T]`` are balanced (:func:`~ctrnn_torchrl.analysis.metrics.is_balanced`)."""
+        theta = trials.get(("next", "truth", "theta"), None)
+        if theta is None:
+            raise KeyError("the balance test reads the true angle ('next', 'truth', 'theta'): the env has none.")
+        return is_balanced(theta.squeeze(-1), trials.get("mask"), trials.get(("next", "terminated")).squeeze(-1))
+
+    def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor):
+        """``keep_balance``: undo an update that loses a learner's noise-free balance.
+
+        Each learner keeps a copy of its best network: the latest balanced one,
+        else the best by noise-free return. An update after which a learner
+        that had balanced no longer does is undone: its weights and Adam
+        moments go back to the kept copy, whose noise-free trial is reported
+        for that update.
+        """
+        if self._kept is None:
+            self._kept = [None] * self.n
+        evaluation, balanced = evaluation.clone(), balanced.clone()
+        reward = evaluation.get(("next", "reward")).squeeze(-1)
+        score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * balanced.to(reward.dtype)
+        for k, kept in enumerate(self._kept):
+            if kept is not None and kept["balanced"] and not balanced[k]:
+                self._restore(k, kept)
+                evaluation[k], balanced[k] = kept["trial"], kept["balanced"]
+            elif balanced[k] or float(score[k]) >= (kept["score"] if kept is not None else -float("inf")):
+                self._kept[k] = {"params": self.params[k].detach().clone(), "moments": self._moments(k),
+                                 "trial": evaluation[k].clone(), "score": float(score[k]), "balanced": bool(balanced[k])}
+        return evaluation, balanced
+
+    def _trained(self) -> list:
+        """``(key, parameter)`` of the stacked parameters Adam trains."""
+        return [(key, p) for key, p in self.params.items(True, True) if isinstance(p, torch.nn.Parameter)]
+
+    def _moments(self, k: int) -> dict:
+        """A copy of learner ``k``'s Adam moments, by ``(parameter key, state name)``."""
+        state = self.optimizer.state
+        return {(key, name): v[k].clone() for key, p in self._trained() for name, v in state.get(p, {}).items()
+                if torch.is_tensor(v) and v.dim()}
+
+    @torch.no_grad()
+    def _restore(self, k: int, kept: dict) -> None:
+        """Learner ``k``'s weights and Adam moments back to a kept copy."""
+        self.params[k].update_(kept["params"])
+        state = self.optimizer.state
+        for key, p in self._trained():
+            for name in state.get(p, {}):
+                if (key, name) in kept["moments"]:
+                    state[p][name][k].copy_(kept["moments"][(key, name)])
+
+    # ------------------------------------------------------------------ policies and checkpoints
+
     def policy_of(self, k: int) -> TensorDictSequential:
         """Learner ``k``'s current network as a stand-alone, noise-free TorchRL policy.
 
@@ -569,9 +431,7 @@ class BatchedLearners:
         """
         if not 0 <= k < self.n:
             raise IndexError(f"learner index {k} out of range for {self.n} learners.")
-        module = copy.deepcopy(self.module)
-        self.params[k].detach().to_module(module.cell, inplace=True)
-        return TensorDictSequential(module, copy.deepcopy(self.policy[1]))
+        return self.policy_from(self.params[k])
 
     def policy_from(self, params: TensorDictBase) -> TensorDictSequential:
         """A stand-alone, noise-free policy with one learner's parameters ``params`` (e.g. ``self.params[k].clone()``)."""
@@ -589,7 +449,6 @@ class BatchedLearners:
             "buffers": [b.state_dict() for b in self.buffers],
             "generators": [g.get_state() for g in self.generators],
             "kept": self._kept,
-            "held": self.held.clone(),
             "seeds": self.seeds,
             "config": dataclasses.asdict(self.config),
         }
@@ -607,10 +466,23 @@ class BatchedLearners:
         for g, s in zip(self.generators, state["generators"]):
             g.set_state(s)
         self._kept = state.get("kept")
-        self.held = state.get("held", torch.zeros(self.n, dtype=torch.bool)).clone()
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Writes a checkpoint atomically (a kill during the write leaves the previous one)."""
         tmp = f"{path}.tmp"
         torch.save({"learners": self.state_dict(), **(extra or {})}, tmp)
         os.replace(tmp, path)
+
+
+def _learner_configs(seeds: Sequence[int], config: LearnerConfig, overrides: Sequence[dict] | None) -> list:
+    """Each learner's config: ``config`` with its overrides (checked: one per seed, only :data:`PER_LEARNER`)."""
+    if len(seeds) < 1:
+        raise ValueError("need at least one seed.")
+    overrides = list(overrides) if overrides is not None else [{} for _ in seeds]
+    if len(overrides) != len(seeds):
+        raise ValueError(f"need one override dict per seed ({len(seeds)}), got {len(overrides)}.")
+    for o in overrides:
+        bad = set(o) - set(PER_LEARNER)
+        if bad:
+            raise ValueError(f"only {PER_LEARNER} may differ per learner, got {sorted(bad)}.")
+    return [config.replace(**o) for o in overrides]
