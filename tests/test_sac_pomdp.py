@@ -5,7 +5,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from ctrnn_torchrl.analysis.animation import write_swingup_gif
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+from ctrnn_torchrl.modules import load_policy
 from ctrnn_torchrl.envs.pomdp import make_task_env
 from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss
 from ctrnn_torchrl.recipes import sac_pomdp as sac
@@ -32,6 +34,15 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
     assert m["core_parameters"] > 0 and m["full_observation"] == (core == "mlp")
     assert list((tmp_path / core / "seed0" / "logs").rglob("loss_qvalue.csv"))
     assert f"| {core} | 1 |" in (tmp_path / "summary.md").read_text()
+    # policy.pt: load_policy rebuilds the actor, and it acts as it did at the end of training
+    policy = load_policy(tmp_path / core / "seed0" / "policy.pt")
+    assert policy.metadata["seed"] == 0 and policy.metadata["config"]["full_observation"] == (core == "mlp")
+    ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, full_observation=core == "mlp")
+    assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)
+    if core == "ctrnn":  # what recipes/play.py draws: the run, with the memory unit nearest the hidden speed
+        out = write_swingup_gif(policy, tmp_path / "play.gif", seconds=1.0)
+        assert out["steps"] == 20 and (tmp_path / "play.gif").read_bytes()[:6] == b"GIF89a"
+        assert out["context_unit"] is not None
 
 
 def _slices(core="gru", burn_in=3, S=4, L=10):

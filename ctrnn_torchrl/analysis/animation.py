@@ -22,6 +22,7 @@ from tensordict.nn import TensorDictSequential
 
 from ..envs import make_swingup_env, swingup_env_kwargs
 from ..envs.native import policy_rollout
+from torchrl.modules.utils import get_primers_from_module
 from .metrics import (
     BALANCE_STEPS, BALANCE_TOLERANCE_DEG, ROBUST_LAST, ROBUST_STEPS, is_balanced, pearson, trial_mask,
 )
@@ -39,6 +40,7 @@ def _env_kwargs(policy: TensorDictSequential) -> dict:
     config = dict(dict(getattr(policy, "metadata", {}) or {}).get("config") or {})
     module = policy[0]
     config.setdefault("full_observation", getattr(getattr(module, "cell", None), "input_size", 1) == 2)
+    config.setdefault("angle_mapping", "linear")
     return swingup_env_kwargs(config)
 
 
@@ -65,7 +67,9 @@ def swingup_rollout(policy: TensorDictSequential, steps: int, **env_kwargs) -> T
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}.")
     env = make_swingup_env(max_steps=steps, **{**_env_kwargs(policy), **env_kwargs})
-    env.append_transform(policy[0].make_tensordict_primer())
+    primer = get_primers_from_module(policy, warn=False)  # the recurrent state's (none for a memoryless actor)
+    if primer is not None:
+        env.append_transform(primer)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         return policy_rollout(env, policy, steps)  # env.rollout's trial, in one native call where it can
 
@@ -93,9 +97,9 @@ def _scores(rollout: TensorDictBase, steps: int) -> dict:
     }
 
 
-def _best_context(rollout: TensorDictBase) -> tuple[int | None, float | None]:
-    """The context unit with the largest ``|Pearson r|`` against the true speed, and its r (``None`` if none)."""
-    context = rollout.get("ctrnn_context", None)
+def _best_context(rollout: TensorDictBase, key="ctrnn_context") -> tuple[int | None, float | None]:
+    """The unit of ``key`` (the context; an agent's memory features) with the largest ``|Pearson r|`` against the true speed, and its r."""
+    context = rollout.get(key, None)
     if context is None or context.shape[-1] == 0 or context.shape[0] < 3:
         return None, None
     r = pearson(context.double(), rollout.get(("next", "truth", "theta_dot")).squeeze(-1).double())
@@ -245,15 +249,17 @@ def write_swingup_gif(
 
     rollout = swingup_rollout(policy, steps, **env_kwargs)
     scores = _scores(rollout, steps)
-    unit, r = _best_context(rollout)
+    memory_key = dict(getattr(policy, "metadata", {}) or {}).get("memory_key", "ctrnn_context")
+    unit, r = _best_context(rollout, memory_key)
     length = float(env_kwargs.get("length", 1.4))  # the rod, as SwingUpPendulumEnv has it (Sec. 3: 1.4 m)
 
     n = rollout.shape[0]
     t = (np.arange(n) + 1) * CONTROL_PERIOD
     theta = rollout.get(("next", "truth", "theta")).squeeze(-1).double().numpy()
     torque = rollout.get("action").squeeze(-1).double().numpy()
-    value = rollout.get("state_value").squeeze(-1).double().numpy()
-    context = rollout.get("ctrnn_context")[:, unit].double().numpy() if unit is not None else None
+    value = rollout.get("state_value", None)  # an agent's actor has no value output
+    value = value.squeeze(-1).double().numpy() if value is not None else None
+    context = rollout.get(memory_key)[:, unit].double().numpy() if unit is not None else None
     # Frame j shows time j / fps: the state after step round(j / (fps dt)) - 1.
     n_frames = int(math.floor(n * CONTROL_PERIOD * fps + 1e-9))
     frame_steps = [min(n - 1, int(round(j / (fps * CONTROL_PERIOD))) - 1) for j in range(1, n_frames + 1)]
@@ -264,7 +270,7 @@ def write_swingup_gif(
         parts = [str(meta["name"])] if meta.get("name") else []
         if meta.get("trials") is not None:
             parts.append(f"after {meta['trials']:,} trials")
-        title = "CTRNN swing-up, noise-free from rest" + (f" ({', '.join(parts)})" if parts else "")
+        title = f"{meta.get('agent', 'CTRNN')} swing-up, noise-free from rest" + (f" ({', '.join(parts)})" if parts else "")
 
     fig, artists = _figure(t, theta, torque, value, context, unit, r, length, title, dpi, scores, seconds)
     canvas = fig.canvas
@@ -349,11 +355,15 @@ def _figure(t, theta, torque, value, context, unit, r, length, title, dpi, score
     a1.step(t, torque, where="pre", lw=1, color="tab:orange")
     a1.set(ylim=(-2.3, 2.3), yticks=[-2, 0, 2])
     a1.set_ylabel("U (N·m)", fontsize=small)
-    a2.plot(t, value, lw=1, color="tab:purple", label="V")
+    if value is not None:
+        a2.plot(t, value, lw=1, color="tab:purple", label="V")
     if context is not None:
-        a2.plot(t, context, lw=1, color="tab:brown", label=f"context unit {unit + 1} (r = {r:+.2f} with true θ̇)")
-    a2.set(ylim=(-0.05, 1.05), yticks=[0, 0.5, 1])
-    a2.legend(fontsize=small - 1, loc="best", ncol=2, frameon=False, handlelength=1.2)
+        name = "context unit" if value is not None else "memory unit"
+        a2.plot(t, context, lw=1, color="tab:brown", label=f"{name} {unit + 1} (r = {r:+.2f} with true θ̇)")
+    if value is not None:  # V and the context units lie in [0, 1]; an agent's memory unit may not
+        a2.set(ylim=(-0.05, 1.05), yticks=[0, 0.5, 1])
+    if value is not None or context is not None:
+        a2.legend(fontsize=small - 1, loc="best", ncol=2, frameon=False, handlelength=1.2)
     a2.set_xlabel("t (s)", fontsize=small)
     cursors = []
     for a in axes:

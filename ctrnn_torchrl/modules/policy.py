@@ -12,10 +12,12 @@ from .cell import CTRNNCell
 from .ctrnn import CTRNNModule
 from .head import ActorCriticHead
 
-__all__ = ["save_policy", "load_policy", "POLICY_FORMAT"]
+__all__ = ["AGENT_FORMAT", "POLICY_FORMAT", "load_policy", "save_agent_policy", "save_policy"]
 
-#: The ``"format"`` entry of a policy file.
+#: The ``"format"`` entry of a policy file of the swing-up learners (a CTRNN and its actor-critic head).
 POLICY_FORMAT = "ctrnn_torchrl.policy/1"
+#: The ``"format"`` entry of a policy file of an agent recipe (:func:`save_agent_policy`).
+AGENT_FORMAT = "ctrnn_torchrl.agent/1"
 
 
 def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metadata: dict | None = None) -> None:
@@ -53,10 +55,26 @@ def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metada
     save_atomically(state, Path(path), what="policy file")
 
 
-def load_policy(path: str | os.PathLike) -> TensorDictSequential:
-    """A saved CTRNN controller as a noise-free TorchRL policy: ``TensorDictSequential(CTRNNModule, ActorCriticHead)``.
+def save_agent_policy(policy, spec: dict, path: str | os.PathLike, *, metadata: dict | None = None) -> None:
+    """Writes an agent recipe's actor (:func:`~ctrnn_torchrl.modules.agents.actor_from_spec` of ``spec``) and its weights.
 
-    It reads ``"observation"`` and the recurrent state and writes
+    ``spec`` is what rebuilds the actor (the memory kind, sizes, action range,
+    CTRNN settings); ``metadata`` what a reader needs besides (the task, the
+    seed, ``"config"`` for the swing-up env, ``"memory_key"``: the features
+    the GIF's memory trace reads). :func:`load_policy` reads it back. Written atomically.
+    """
+    state = {"format": AGENT_FORMAT, "spec": dict(spec),
+             "weights": {k: v.detach().clone() for k, v in policy.state_dict().items()},
+             "metadata": dict(metadata or {})}
+    save_atomically(state, Path(path), what="policy file")
+
+
+def load_policy(path: str | os.PathLike) -> TensorDictSequential:
+    """A saved controller as a TorchRL policy: a swing-up learner's ``TensorDictSequential(CTRNNModule, ActorCriticHead)``,
+    or an agent recipe's actor (:func:`save_agent_policy`: a ``ProbabilisticActor``; run it under
+    ``set_exploration_type(ExplorationType.DETERMINISTIC)`` for its noise-free action).
+
+    A learner's policy reads ``"observation"`` and the recurrent state and writes
     ``"action"`` (and ``"state_value"``, the context, ...). An env it runs in
     needs the module's primer, as for any recurrent TorchRL module, and the
     observation the policy learnt on: a run's files hold the learner's config
@@ -86,8 +104,15 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # noqa: BLE001
         raise ValueError(f"{path}: not a readable policy file ({type(err).__name__}: {err}).") from None
+    if isinstance(state, dict) and state.get("format") == AGENT_FORMAT:
+        from .agents import actor_from_spec
+
+        policy = actor_from_spec(state["spec"])
+        policy.load_state_dict(state["weights"])
+        policy.metadata = state["metadata"]
+        return policy
     if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
-        raise ValueError(f"{path}: not a ctrnn_torchrl policy file (no format {POLICY_FORMAT!r}).")
+        raise ValueError(f"{path}: not a ctrnn_torchrl policy file (no format {POLICY_FORMAT!r} or {AGENT_FORMAT!r}).")
     c = state["cell"]
     cell = CTRNNCell(
         c["input_size"], c["hidden_size"], c["context_size"], c["output_size"], tau=c["tau"],

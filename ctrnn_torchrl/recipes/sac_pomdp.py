@@ -35,13 +35,13 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
 from torchrl.envs import ExplorationType, set_exploration_type
-from torchrl.modules import ProbabilisticActor, TanhNormal, set_recurrent_mode
+from torchrl.modules import set_recurrent_mode
 from torchrl.modules.utils import get_primers_from_module
 from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger
@@ -52,7 +52,9 @@ from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mas
 from ..envs import check_hide, gym_spec, make_swingup_env
 from ..envs.pomdp import SWINGUP, make_task_env
 from ..learners.cli import parse_ints
+from ..modules.agents import tanh_actor
 from ..modules.cores import KINDS, core_parameters, make_core
+from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
 from .ppo_pomdp import DEFAULT_HIDE, parse_set
 
@@ -166,9 +168,10 @@ class QHead(nn.Module):
 
 
 def make_agent(kind: str, args, env) -> dict:
-    """The policy (actor core + head, which collects), the loss's heads over features, and the two cores.
+    """The policy (actor core + head, which collects), the loss's heads over features, the two cores, and the actor's spec.
 
-    The actor is a ``TanhNormal`` over the action box; the twin Q heads (SACLoss
+    The actor is a ``TanhNormal`` over the action box
+    (:func:`~ctrnn_torchrl.modules.agents.tanh_actor`); the twin Q heads (SACLoss
     makes the pair and their targets) share one critic core.
     """
     obs_size = env.observation_spec_unbatched["observation"].shape[-1]
@@ -176,21 +179,15 @@ def make_agent(kind: str, args, env) -> dict:
     if not isinstance(spec, Bounded):
         raise ValueError(f"{args.task}: SAC here needs a box action, got {spec}")
     ctrnn = args.ctrnn if kind == "ctrnn" else None
+    actor_spec = {"kind": kind, "obs_size": obs_size, "hidden": args.hidden, "head": args.head,
+                  "low": spec.space.low.tolist(), "high": spec.space.high.tolist(), "ctrnn": ctrnn}
     actor_core = make_core(kind, obs_size, args.hidden, prefix="actor", ctrnn=ctrnn)
     critic_core = make_core(kind, obs_size, args.hidden, prefix="q", ctrnn=ctrnn)
-    n = spec.shape[-1]
-    head = TensorDictModule(
-        nn.Sequential(nn.Linear(args.hidden, args.head), nn.ReLU(), nn.Linear(args.head, args.head), nn.ReLU(),
-                      nn.Linear(args.head, 2 * n), NormalParamExtractor()), ["actor_embed"], ["loc", "scale"])
-
-    def actor(*modules):
-        return ProbabilisticActor(TensorDictSequential(*modules), in_keys=["loc", "scale"], spec=spec,
-                                  distribution_class=TanhNormal,
-                                  distribution_kwargs={"low": spec.space.low, "high": spec.space.high})
-
-    qvalue = TensorDictModule(QHead(args.hidden, n, args.head), ["q_embed", "action"], ["state_action_value"])
-    return {"policy": actor(actor_core, head), "actor_head": actor(head), "qvalue": qvalue,
-            "actor_core": actor_core, "critic_core": critic_core, "cores": [actor_core, critic_core]}
+    policy, head = tanh_actor(actor_core, args.hidden, args.head, spec.space.low, spec.space.high)
+    qvalue = TensorDictModule(QHead(args.hidden, spec.shape[-1], args.head), ["q_embed", "action"],
+                              ["state_action_value"])
+    return {"policy": policy, "actor_head": head, "qvalue": qvalue, "actor_core": actor_core,
+            "critic_core": critic_core, "cores": [actor_core, critic_core], "spec": actor_spec}
 
 
 def primers(module) -> list:
@@ -331,6 +328,11 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
         metrics["robust_balance"] = robust_test(actor, full)
         metrics["balance_checks"] = balances
+    name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
+    save_agent_policy(actor, agent["spec"], out / "policy.pt", metadata={
+        "agent": f"SAC, {name}", "name": f"seed {seed}", "trials": frames // 120 if args.task == SWINGUP else None,
+        "task": args.task, "hide": args.hide, "seed": seed, "frames": frames,
+        "config": {"full_observation": full}, "memory_key": None if kind == "mlp" else "actor_embed"})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
 

@@ -1,0 +1,54 @@
+"""The SAC recipe's actor as a buildable piece: a memory core, an MLP head and a ``TanhNormal`` over the action box.
+
+:func:`tanh_actor` makes it twice over the same head: the policy that acts on
+observations (core + head) and the head alone over the core's features, which
+:class:`~ctrnn_torchrl.objectives.recurrent_sac.RecurrentSACLoss` scores.
+:func:`actor_from_spec` rebuilds the policy from the small dict a policy file
+keeps (:func:`~ctrnn_torchrl.modules.save_agent_policy`), so that a trained
+actor loads without the recipe.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import ProbabilisticActor, TanhNormal
+
+from .cores import make_core
+
+__all__ = ["actor_from_spec", "tanh_actor"]
+
+
+def tanh_actor(core, features: int, units: int, low, high) -> tuple[ProbabilisticActor, ProbabilisticActor]:
+    """``(policy, head)``: ``core`` then two hidden layers of ``units`` (ReLU) to a ``TanhNormal`` on ``[low, high]``.
+
+    ``policy`` reads what ``core`` reads and writes ``"action"``; ``head`` is the
+    same modules past the core, reading its output key. Both share every parameter.
+
+    Examples:
+        >>> from ctrnn_torchrl.modules.cores import make_core
+        >>> policy, head = tanh_actor(make_core("gru", 1, 8, prefix="actor"), 8, 16, -2.0, 2.0)
+        >>> head.in_keys
+        ['actor_embed']
+    """
+    low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+    n = max(low.numel(), high.numel())
+    spec = Bounded(low.expand(n).clone(), high.expand(n).clone(), shape=(n,))
+    mlp = nn.Sequential(nn.Linear(features, units), nn.ReLU(), nn.Linear(units, units), nn.ReLU(),
+                        nn.Linear(units, 2 * n), NormalParamExtractor())
+    module = TensorDictModule(mlp, [core.out_keys[0]], ["loc", "scale"])
+
+    def actor(*modules):
+        return ProbabilisticActor(TensorDictSequential(*modules), in_keys=["loc", "scale"], spec=spec,
+                                  distribution_class=TanhNormal,
+                                  distribution_kwargs={"low": spec.space.low, "high": spec.space.high})
+
+    return actor(core, module), actor(module)
+
+
+def actor_from_spec(spec: dict) -> ProbabilisticActor:
+    """The policy :func:`tanh_actor` builds for ``spec`` (``kind``, ``obs_size``, ``hidden``, ``head``, ``low``, ``high``, ``ctrnn``)."""
+    core = make_core(spec["kind"], int(spec["obs_size"]), int(spec["hidden"]), prefix="actor",
+                     ctrnn=spec.get("ctrnn"))
+    return tanh_actor(core, int(spec["hidden"]), int(spec["head"]), spec["low"], spec["high"])[0]
