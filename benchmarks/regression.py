@@ -10,7 +10,7 @@ stored/hold flags, collected trials (every key), losses, noise-free evaluation
 and balance flags, the noise std and the learning rate of the schedules, then the
 final weights, Adam state, databases, noise streams and a 20 s noise-free trial
 of each network; plus the shipped policy's 20 s rollout
-(``docs/policies/swingup_seed13.pt``, native and ``env.rollout``) and the bare
+(``load_policy("swingup-seed13")``, native and ``env.rollout``) and the bare
 kernels on fixed random inputs (the scan and its BPTT in float32 and float64,
 one update's training in float64, float32 one by one and 16 in SIMD lanes).
 With ``CTRNN_TORCHRL_NATIVE=0`` it records the torch paths instead (two settings,
@@ -101,7 +101,7 @@ def record_policy() -> dict:
     from ctrnn_torchrl.envs import make_swingup_env, swingup_env_kwargs
     from ctrnn_torchrl.envs.native import policy_rollout
 
-    policy = load_policy(ROOT / "docs/policies/swingup_seed13.pt")
+    policy = load_policy("swingup-seed13")
     env = make_swingup_env(max_steps=400, **swingup_env_kwargs(policy.metadata["config"]))
     env.append_transform(policy[0].make_tensordict_primer())
     out = {}

@@ -1,75 +1,7 @@
 """Watch a trained controller: run a saved CTRNN policy noise-free from rest and write it as an animated GIF.
 
-    python recipes/play.py runs/seed0/policy.pt --seconds 20 --out swingup.gif
-
-POLICY is a file of ``ctrnn_torchrl.save_policy`` (a run writes ``policy.pt``,
-its best noise-free network, and ``final_policy.pt`` per learner). The GIF
-shows the pendulum to scale, a clock, and the traces of the angle, the torque
-U, the value V and the context unit most correlated with the hidden speed.
-The command prints the run's return and whether it balanced: *balanced* is the
-product's test on the first 6 s (its last 2 s all within 10 degrees of
-upright), *robust* the same over the last 15 s of 20 s (``docs/readings.md``,
-"Success").
-"""
-from __future__ import annotations
-
-import argparse
-import math
-import sys
-from pathlib import Path
-
-import torch
-
-from ctrnn_torchrl.analysis.animation import CONTROL_PERIOD, write_swingup_gif
-from ctrnn_torchrl.modules import load_policy
-
-
-def _verdict(value: bool | None, too_short: str) -> str:
-    return too_short if value is None else ("yes" if value else "no")
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Parses the command line, renders the GIF, prints the scores; a bad argument or file exits 2 (argparse)."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("policy", type=Path, metavar="POLICY", help="a policy file (policy.pt, final_policy.pt)")
-    parser.add_argument("--seconds", type=float, default=20.0, help="length of the run (default 20 s)")
-    parser.add_argument("--out", type=Path, default=Path("swingup.gif"), help="the GIF to write (default swingup.gif)")
-    parser.add_argument("--fps", type=float, default=10.0, help="frames per second, at most 20 (default 10)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    args = parser.parse_args(argv)
-
-    steps = args.seconds / CONTROL_PERIOD
-    if not (math.isfinite(args.seconds) and args.seconds > 0 and abs(steps - round(steps)) < 1e-6):
-        parser.error(f"--seconds must be a positive multiple of {CONTROL_PERIOD} s, got {args.seconds}")
-    if not (math.isfinite(args.fps) and 0 < args.fps <= 1 / CONTROL_PERIOD):
-        parser.error(f"--fps must lie in (0, {1 / CONTROL_PERIOD:g}], got {args.fps}")
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
-    if not args.policy.exists():
-        parser.error(f"{args.policy}: no such policy file")
-    if not args.policy.is_file():
-        parser.error(f"{args.policy}: a folder, not a policy file")
-    if not args.out.parent.is_dir():
-        parser.error(f"--out {args.out}: the folder {args.out.parent} does not exist")
-    torch.set_num_threads(args.threads)
-    try:
-        policy = load_policy(args.policy)
-    except ValueError as err:  # load_policy names the file and what is wrong with it
-        parser.error(str(err).strip().splitlines()[0])
-    except Exception as err:  # noqa: BLE001 - a policy file of this format that does not build
-        parser.error(f"{args.policy}: not a loadable policy file ({type(err).__name__}: "
-                     f"{str(err).strip().splitlines()[0] if str(err).strip() else ''})")
-
-    out = write_swingup_gif(policy, args.out, seconds=args.seconds, fps=args.fps)
-    print(f"return: {out['return']:.6f} over {args.seconds:g} s ({out['steps']} steps"
-          + (", over-rotated" if out["over_rotated"] else "") + ")")
-    print(f"balanced: {_verdict(out['balanced'], 'n/a (shorter than a 6 s trial)')} "
-          f"(the first 6 s: the last 2 s within 10 degrees of upright)")
-    print(f"robust: {_verdict(out['robust_balanced'], 'n/a (shorter than 20 s)')} "
-          f"(the first 20 s: the last 15 s within 10 degrees of upright)")
-    print(f"wrote {args.out} ({out['frames']} frames, {out['render_s']:.1f} s)")
-    return 0
-
+The program is ``ctrnn_torchrl.recipes.play`` (installed as a console script too; ``--help``)."""
+from ctrnn_torchrl.recipes.play import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -24,6 +24,7 @@ SLOW_TESTS = {
     "test_ppo_pomdp.py": {"test_all_cores_on_pendulum_without_velocity", "test_discrete_actions_and_learnt_tau_on_cartpole"},
     "test_sac_pomdp.py": {"test_each_core_runs_end_to_end_and_writes_its_files"},
     "test_peers.py": {"test_the_peer_writes_the_fields_the_report_reads_beside_the_recipe"},
+    "test_package.py": {"test_the_wheel_holds_the_recipes_and_the_shipped_controller_and_installs_them"},
 }
 
 

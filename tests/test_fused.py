@@ -109,4 +109,7 @@ def test_learners_in_simd_lanes_compute_what_they_compute_one_by_one():
         results.append((weights, [optimizer.state[w]["exp_avg_sq"] for w in weights], losses))
     for a, b in zip(results[0][0] + results[0][1], results[1][0] + results[1][1]):
         assert torch.equal(a, b)
-    assert results[0][2] == results[1][2]
+    (lanes, alone), (lanes_per, alone_per) = (results[0][2], results[1][2]), (
+        results[0][2].pop("per_learner"), results[1][2].pop("per_learner"))
+    assert lanes == alone
+    assert all(torch.equal(lanes_per[k], alone_per[k]) for k in lanes_per) and lanes_per["loss_value"].shape == (18,)

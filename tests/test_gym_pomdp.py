@@ -1,6 +1,5 @@
 """The Gymnasium POMDP recipe: its env hides theta_dot, its Gym-scale returns are Gymnasium's, and it runs."""
 import functools
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -14,9 +13,7 @@ from ctrnn_torchrl.learners import BatchedLearners, LearnerConfig
 torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("gym_pomdp", ROOT / "recipes" / "gym_pomdp.py")
-gym_pomdp = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(gym_pomdp)
+from ctrnn_torchrl.recipes import gym_pomdp  # noqa: E402  (recipes/gym_pomdp.py runs its main)
 
 TINY = LearnerConfig(max_steps=200, epochs=1, train_trials=2)
 

@@ -17,10 +17,9 @@ CONFIG = LearnerConfig(epochs=1, trials_per_update=2)
 
 
 def _recipe():
-    spec = importlib.util.spec_from_file_location("swingup_recipe_for_loggers", ROOT / "recipes" / "pendulum_swingup.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
-    return recipe
+    from ctrnn_torchrl.recipes import pendulum_swingup  # recipes/pendulum_swingup.py runs its main
+
+    return pendulum_swingup
 
 
 def _train(out: Path, logger: str, *, resume_at: int | None = None, n: int = 2) -> None:
@@ -63,10 +62,29 @@ def test_csv_and_tensorboard_log_the_same_scalars(tmp_path, resume_at):
                                        "stored", "trials_stored", "success", "learned_balance"}
         for key, rows in csv.items():
             assert [step for step, _ in rows] == [2, 4], key  # one row per update, each once
+            if key.startswith("seconds_"):  # wall times: no two runs share them
+                continue
             # tensorboard stores float32: the same numbers, rounded to float32
             assert tb[key] == [(step, float(np.float32(value))) for step, value in rows], key
     # and the two learners' logs are their own
     assert csv_scalars(tmp_path / "csv" / "logs" / "seed0") != csv_scalars(tmp_path / "csv" / "logs" / "seed1")
+
+
+def test_an_update_logs_its_losses_td_error_schedules_and_seconds_and_the_run_its_settings(tmp_path):
+    _train(tmp_path, "csv")
+    per_learner = {}
+    for name in ("seed0", "seed1"):
+        scalars = csv_scalars(tmp_path / "logs" / name)
+        assert {"loss_prediction", "loss_value", "loss_action", "td_error_mean", "td_error_std", "sigma", "lr",
+                "seconds_collect", "seconds_train", "seconds_eval", "stored", "trials_stored"} <= set(scalars)
+        assert all(v >= 0 for key in ("td_error_std", "sigma", "lr", "seconds_train") for _, v in scalars[key])
+        assert scalars["sigma"][0][1] == pytest.approx(CONFIG.sigma_start, rel=1e-3)
+        assert scalars["lr"][0][1] == pytest.approx(CONFIG.lr)
+        per_learner[name] = scalars["loss_value"]
+        (path,) = (tmp_path / "logs" / name / "texts").glob("hparams*.txt")
+        hparams = path.read_text()
+        assert f"seed: {name[4:]}" in hparams and f"epochs: {CONFIG.epochs}" in hparams
+    assert per_learner["seed0"] != per_learner["seed1"]  # each learner's own loss terms
 
 
 @pytest.mark.parametrize("logger", ["tensorboard", "wandb", "mlflow"])

@@ -573,7 +573,7 @@ def test_the_shipped_policy_still_gives_its_20_s_return():
     from ctrnn_torchrl import load_policy
     from ctrnn_torchrl.envs import make_swingup_env, swingup_env_kwargs
 
-    policy = load_policy("docs/policies/swingup_seed13.pt")
+    policy = load_policy("swingup-seed13")
     env = make_swingup_env(max_steps=400, **swingup_env_kwargs(policy.metadata["config"]))
     env.append_transform(policy[0].make_tensordict_primer())
     assert round(float(env.rollout(400, policy)["next", "reward"].sum()), 4) == 353.6366

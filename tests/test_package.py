@@ -30,3 +30,40 @@ def test_version_is_written_in_one_place_and_is_the_installed_ones():
     # pyproject.toml takes it from _version.py: no second copy to drift
     pyproject = (ROOT / "pyproject.toml").read_text()
     assert 'dynamic = ["version"]' in pyproject and "\nversion =" not in pyproject.split("[tool.setuptools.dynamic]")[0]
+
+
+SCRIPTS = ("ctrnn-swingup", "ctrnn-play", "ctrnn-sweep", "ctrnn-ppo", "ctrnn-sac", "ctrnn-gym")
+
+
+def test_the_wheel_holds_the_recipes_and_the_shipped_controller_and_installs_them(tmp_path):
+    """Built, installed apart from the clone and used from another folder: the console scripts and a named policy."""
+    import os
+    import subprocess
+    import sys
+    import zipfile
+
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
+                    str(tmp_path / "dist"), str(ROOT)], check=True, capture_output=True)
+    (wheel,) = (tmp_path / "dist").glob("ctrnn_torchrl-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    for name in ("ctrnn_torchrl/recipes/ppo_pomdp.py", "ctrnn_torchrl/recipes/sac_pomdp.py",
+                 "ctrnn_torchrl/recipes/pendulum_swingup.py", "ctrnn_torchrl/recipes/play.py",
+                 "ctrnn_torchrl/policies/swingup-seed13.pt", "ctrnn_torchrl/_native/kernels.c"):
+        assert name in names, name
+    entry_points = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
+    assert all(f"{script} = " in entry_points for script in SCRIPTS)
+    # installed into a folder of its own (its dependencies are this venv's), then used from elsewhere
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    where = tmp_path / "elsewhere"
+    where.mkdir()
+    help_ = subprocess.run([str(target / "bin" / "ctrnn-ppo"), "--help"], cwd=where, env=env, capture_output=True,
+                           text=True, check=True)
+    assert "--core" in help_.stdout and "--env-id" in help_.stdout
+    code = ("import ctrnn_torchrl; from ctrnn_torchrl import load_policy; p = load_policy('swingup-seed13'); "
+            "print(ctrnn_torchrl.__file__); print(p.metadata['seed'])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=where, env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[0].startswith(str(target)) and out[1] == "13"

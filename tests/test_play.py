@@ -1,5 +1,4 @@
 """Watching a controller: ``write_swingup_gif`` and ``recipes/play.py``."""
-import importlib.util
 import math
 import os
 import subprocess
@@ -22,14 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PLAY = ROOT / "recipes" / "play.py"
 
 
-def _play():
-    spec = importlib.util.spec_from_file_location("play_recipe", PLAY)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-play = _play()
+from ctrnn_torchrl.recipes import play  # noqa: E402  (recipes/play.py, PLAY, runs its main)
 
 
 @pytest.fixture(scope="module")

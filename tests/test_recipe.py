@@ -1,7 +1,6 @@
 """The swing-up recipe as a user runs it: outputs, strict resume, exact logs after a kill, every bad input refused,
 a folder that moves, one process per folder, signals that say so, a full disk."""
 import errno
-import importlib.util
 import json
 import os
 import re
@@ -24,14 +23,7 @@ FAULTS = ROOT / "tests" / "faults.py"  # runs the recipe with a fault patched in
 QUICK = ["--set", "epochs=2", "train_trials=3", "trials_per_update=2", "--no-gif", "--no-figures"]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("swingup_recipe", RECIPE)
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
-    return recipe
-
-
-recipe = _load()
+from ctrnn_torchrl.recipes import pendulum_swingup as recipe  # noqa: E402  (RECIPE runs its main)
 
 
 def _env(env=None) -> dict:
@@ -84,7 +76,9 @@ def snapshot(folder: Path) -> dict:
 
 
 def logs(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): p.read_text() for p in sorted((folder / "logs").rglob("*.csv"))}
+    """Every CSV log but the wall times (``seconds_*``: no two runs share them)."""
+    return {str(p.relative_to(folder)): p.read_text() for p in sorted((folder / "logs").rglob("*.csv"))
+            if not p.name.startswith("seconds_")}
 
 
 def test_recipe_writes_each_learners_outputs_and_a_policy_that_loads(tmp_path):

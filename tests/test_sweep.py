@@ -1,5 +1,4 @@
 """recipes/sweep.py on a local Ray: a row per setting, the learners of the swing-up recipe bit for bit, a killed sweep resumed."""
-import importlib.util
 import json
 import os
 import re
@@ -20,15 +19,8 @@ LEARNERS = [f"seed{s}_{label}" for label in SETTINGS for s in (0, 1)]
 KEYS = ("returns", "stored", "eval_returns", "eval_balanced", "best_return", "learned_balance_trial", "trials_total")
 
 
-def _load(path: Path, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-sweep_recipe = _load(SWEEP, "sweep_recipe")
-swingup_recipe = _load(ROOT / "recipes" / "pendulum_swingup.py", "swingup_recipe_for_sweep")
+from ctrnn_torchrl.recipes import pendulum_swingup as swingup_recipe  # noqa: E402  (SWEEP and
+from ctrnn_torchrl.recipes import sweep as sweep_recipe  # noqa: E402  recipes/pendulum_swingup.py run these mains)
 
 
 def metrics(out: Path) -> dict:

@@ -180,6 +180,9 @@ def _build(cc: str) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
+    # the first use on this CPU pays the build (6-17 s): say so, once, rather than sit silent in a constructor
+    print(f"ctrnn_torchrl: building the native kernels for this CPU with {cc} (once; cached in {target.parent})",
+          file=sys.stderr, flush=True)
     try:
         proc = subprocess.run([cc, *_FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True)
         if proc.returncode:

@@ -262,8 +262,9 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
     """``summary.md``: one row per learner, the counts over learners, and a row per setting of a sweep."""
     rows = [
         "| learner | learned balance (trial) | wall s to balance | kept | robust | eval return | noisy hold "
-        "(stored / all trials) | best return | max abs context r | speed R2, theta / theta + context | V_max | wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "(stored / all trials) | best return | max abs context r | speed R2, theta / theta + context | V_max | wall s "
+        "| policy.pt |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[str, list[tuple[LearnerRecord, dict, float]]] = {}
     for rec in records:
@@ -276,10 +277,13 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
             f"| {_yes(m['kept_balance'])} | {_yes(m['robust_balance'])} | {_num(m['eval_return'], 1)} | {hold} "
             f"| {m['best_return']:.1f} | {corr:.2f} "
             f"| {_num(m['speed_r2']['theta'], 2)} / {_num(m['speed_r2']['theta_context'], 2)} "
-            f"| {m['value_max']:.2f} | {m['wall_s']:.0f} |"
+            f"| {m['value_max']:.2f} | {m['wall_s']:.0f} "
+            f"| {'balanced' if rec.learned_balance else 'not balanced: the best return'} (trial {rec.best_params_trial}) |"
         )
     n = len(records)
     text = "\n".join(rows) + "\n\n" + _counts(records) + "\n"
+    text += ("\n`policy.pt`: a learner's first balanced network, or, for one that never balanced, its best noise-free "
+             "network (its file's `metadata[\"balanced\"]` says which); `final_policy.pt`: the network at the end.\n")
     text += "\n" + _by_setting(groups)
     if config is not None:
         text += f"\nConfig: `{dataclasses.asdict(config)}`\n"

@@ -80,10 +80,13 @@ class DiscountedReturnScaling(Transform):
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
-        >>> env = TransformedEnv(GymEnv("CartPole-v1"), DiscountedReturnScaling(gamma=0.98))
-        >>> rollout = env.rollout(10)
-        >>> bool((rollout["next", "reward"] > 0).all() and (rollout["next", "reward"] < 1).all())
+        >>> scaling = DiscountedReturnScaling(gamma=0.98)
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"), scaling)
+        >>> rollout = env.rollout(8)  # CartPole pays 1 a step: positive rewards, divided by std(R) <= clip
+        >>> bool((rollout["next", "reward"] > 0).all() and (rollout["next", "reward"] <= 10).all())
         True
+        >>> round(scaling.count.item())  # the returns folded into the moments so far, one a step
+        8
     """
 
     def __init__(self, gamma: float, *, eps: float = 1e-8, clip: float = 10.0, in_key="reward"):

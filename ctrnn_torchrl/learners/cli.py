@@ -117,7 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of what a run writes: ``--logger``, ``--checkpoint-every``, ``--no-gif``, ``--no-figures``."""
+    """The flags of what a run writes and shows: ``--logger``, ``--checkpoint-every``, ``--no-gif``, ``--no-figures``, ``--no-progress``."""
     from .run import LOGGERS
 
     parser.add_argument("--logger", choices=LOGGERS, default="csv",
@@ -127,6 +127,7 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds between checkpoints (default 60; also at the end and on Ctrl-C)")
     parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the paper's figures per learner")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. for a log file)")
 
 
 def check_output_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -175,7 +176,13 @@ def check_out(parser: argparse.ArgumentParser, path: str | os.PathLike, flag: st
 
 
 def resume_command(script: str | os.PathLike, argv: list[str]) -> str:
-    """The command that runs ``script`` again with ``argv`` (relative to here if below here), for a shell."""
+    """The command that runs ``script`` again with ``argv``, for a shell.
+
+    A ``.py`` file runs through ``python`` (relative to here if below here); a
+    console script (``ctrnn-swingup``, ...) by its name.
+    """
+    if not str(script).endswith(".py"):
+        return shlex.join([Path(script).name, *argv])
     here = Path(script).resolve()
     shown = os.path.relpath(here)
     return shlex.join(["python", shown if not shown.startswith("..") else str(here), *argv])

@@ -5,8 +5,9 @@ drive: ``N`` learners as one :class:`BatchedLearners`, a noise-free trial of
 every network after every update (the *learned balance* test), per-learner
 records and TorchRL logs, checkpoints a killed run resumes from, and at the end
 the outputs of ``docs/readings.md`` ("What a run writes"): per learner
-``metrics.json``, the paper's figures, ``policy.pt`` (the best noise-free
-network) and ``final_policy.pt``, and one ``summary.md``.
+``metrics.json``, the paper's figures, ``policy.pt`` (the first balanced
+network; for a learner that never balanced, its best noise-free one: the file's
+``metadata["balanced"]`` says which) and ``final_policy.pt``, and one ``summary.md``.
 
 Resuming is strict: a checkpoint written with other seeds, names, settings
 or another logger is refused, naming each difference, before anything in the
@@ -19,8 +20,10 @@ itself. One process at a time runs in a folder (``run.lock``, see
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.util
+import logging
 import math
 import os
 import shutil
@@ -121,7 +124,11 @@ def _differences(saved: dict, asked: dict) -> list[str]:
         if saved.get(key) != asked.get(key):
             out.append(f"{key}: checkpoint {saved.get(key)}, command {asked.get(key)}")
     a, b = saved.get("config", {}), asked.get("config", {})
-    for field in sorted(set(a) | set(b)):
+    gone = sorted(set(a) - set(b))
+    if gone:  # a checkpoint of an earlier version, with settings this one no longer has
+        out.append(f"settings this version of ctrnn-torchrl no longer has: {', '.join(gone)} (the checkpoint was "
+                   f"written by an earlier version; resume it with that one)")
+    for field in sorted(set(b) | (set(a) - set(gone))):
         if a.get(field, "<absent>") != b.get(field, "<absent>"):
             out.append(f"{field}: checkpoint {a.get(field, '<absent>')!r}, command {b.get(field, '<absent>')!r}")
     return out
@@ -302,6 +309,9 @@ class SwingUpRun:
         self.out.mkdir(parents=True, exist_ok=True)
         self.loggers = [self._make_logger(name, s) for name, s in zip(self.names, logger_states)]
         self._open_loggers = list(self.loggers)
+        if state is None:  # a run's settings, once: each learner's whole config and its seed
+            for lg, cfg, seed in zip(self.loggers, self.learners.configs, self.seeds):
+                lg.log_hparams(hparams(cfg, seed))
         if state is not None and self.logger_type == "csv":
             for lg in self.loggers:
                 _rewrite_csv(lg)
@@ -335,15 +345,17 @@ class SwingUpRun:
         """One update of every learner, its noise-free evaluation, the records and the logs."""
         learners = self.learners
         trial = learners.trial
-        result = learners.run_trial()  # with its noise-free evaluation (evaluate_every_update)
+        sigma, lr = learners.sigma(trial), learners.optimizer.param_groups[0]["lr"]  # this update's
+        result = learners.update()  # with its noise-free evaluation (evaluate_every_update)
         evaluation, eval_s = result["evaluation"], result["eval_s"]
         wall = self.wall
         balanced = []
         for k, rec in enumerate(self.records):
             rec.record(trial, result, k, wall, collect_s=result["collect_s"], train_s=result["train_s"])
             balanced.append(rec.record_eval(learners.trial, evaluation[k], learners.params[k], wall, eval_s))
-        for lg, rec in zip(self.loggers, self.records):
-            for key, value in rec.scalars().items():
+        extra = update_scalars(result, sigma, lr, learners.schedules.tau_value)
+        for lg, rec, more in zip(self.loggers, self.records, extra):
+            for key, value in {**rec.scalars(), **more}.items():
                 lg.log_scalar(key, value, step=learners.trial)
         result["balanced"] = balanced
         return result
@@ -372,13 +384,16 @@ class SwingUpRun:
         """
         if not isinstance(max_trials, int) or max_trials < 1:
             raise ValueError(f"max_trials must be a positive int, got {max_trials!r}.")
-        bar = None
+        bar, redirect = None, contextlib.nullcontext()
         if self.progress:
             from tqdm import tqdm
+            from tqdm.contrib.logging import logging_redirect_tqdm
 
             bar = tqdm(initial=min(self.learners.trial, max_trials), total=max_trials, desc="trials per learner")
+            redirect = logging_redirect_tqdm(loggers=[logging.getLogger("torchrl")])  # its INFO lines above the bar
         self._stop = self.stopped_by = None
         restore = self._catch_signals()
+        redirect.__enter__()
         saved, whole = False, True  # whole: the state is of whole updates, safe to save
         try:
             while self._stop is None and not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
@@ -406,6 +421,7 @@ class SwingUpRun:
             self.stopped_by = self._stop
         finally:
             restore()
+            redirect.__exit__(None, None, None)
             if bar is not None:
                 bar.close()
             if whole and not saved:  # stopped before the last update's checkpoint, or nothing to do
@@ -522,6 +538,44 @@ class SwingUpRun:
 
 def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
+
+
+def hparams(config: LearnerConfig, seed: int) -> dict:
+    """A learner's settings for a logger's ``log_hparams``: every ``LearnerConfig`` field (lists as text) and its seed."""
+    out = {"seed": int(seed)}
+    for name, value in dataclasses.asdict(config).items():
+        out[name] = value if isinstance(value, (bool, int, float, str)) else str(value)
+    return out
+
+
+def update_scalars(result: dict, sigma: torch.Tensor, lr: float, tau_value: torch.Tensor) -> list[dict[str, float]]:
+    """Per learner, what an update did beside its outcomes: the loss terms, the TD error, the schedules, the seconds.
+
+    The loss terms are the last epoch's (each learner's own where the native
+    kernels trained it, else the batch's); the TD error ``r_hat`` (Eq. 5) is
+    over the update's collected trials with the values the network output as it
+    acted; ``sigma`` the exploration std (output units), ``lr`` Adam's rate;
+    ``seconds_*`` the wall time of the update's collection, training and
+    noise-free evaluation (shared by the batch, and, unlike the rest, not
+    reproducible between runs).
+    """
+    from ..objectives.td import continuous_td_error
+
+    rollout, losses = result["rollout"], result["losses"]
+    mask = rollout.get("mask")
+    td = continuous_td_error(rollout.get("state_value").squeeze(-1), rollout.get(("next", "reward")).squeeze(-1), mask,
+                             tau_value=tau_value.reshape((-1,) + (1,) * (mask.ndim - 1)).to(torch.float32))
+    per = losses.get("per_learner")
+    out = []
+    for k in range(mask.shape[0]):
+        errors = td[k][mask[k]].double()
+        row = {name: float(per[name][k]) if per is not None else float(losses[name])
+               for name in ("loss_prediction", "loss_value", "loss_action")}
+        row.update(td_error_mean=float(errors.mean()), td_error_std=float(errors.std(unbiased=False)),
+                   sigma=float(sigma[k]), lr=float(lr), seconds_collect=float(result["collect_s"]),
+                   seconds_train=float(result["train_s"]), seconds_eval=float(result.get("eval_s", 0.0)))
+        out.append(row)
+    return out
 
 
 def _rewrite_csv(logger) -> None:

@@ -12,7 +12,7 @@ from .cell import CTRNNCell
 from .ctrnn import CTRNNModule
 from .head import ActorCriticHead
 
-__all__ = ["AGENT_FORMAT", "POLICY_FORMAT", "load_policy", "save_agent_policy", "save_policy"]
+__all__ = ["AGENT_FORMAT", "POLICY_FORMAT", "load_policy", "save_agent_policy", "save_policy", "shipped_policies"]
 
 #: The ``"format"`` entry of a policy file of the swing-up learners (a CTRNN and its actor-critic head).
 POLICY_FORMAT = "ctrnn_torchrl.policy/1"
@@ -69,10 +69,25 @@ def save_agent_policy(policy, spec: dict, path: str | os.PathLike, *, metadata: 
     save_atomically(state, Path(path), what="policy file")
 
 
+def shipped_policies() -> dict[str, Path]:
+    """The trained controllers installed with the package, by name: ``{"swingup-seed13": <path>, ...}``.
+
+    Examples:
+        >>> sorted(shipped_policies())
+        ['swingup-seed13']
+    """
+    from importlib.resources import files
+
+    folder = files("ctrnn_torchrl") / "policies"
+    return {Path(str(f)).stem: Path(str(f)) for f in folder.iterdir() if str(f).endswith(".pt")}
+
+
 def load_policy(path: str | os.PathLike) -> TensorDictSequential:
     """A saved controller as a TorchRL policy: a swing-up learner's ``TensorDictSequential(CTRNNModule, ActorCriticHead)``,
     or an agent recipe's actor (:func:`save_agent_policy`: a ``ProbabilisticActor``; run it under
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` for its noise-free action).
+    ``path`` is a file, or the name of a controller installed with the package
+    (:func:`shipped_policies`, e.g. ``"swingup-seed13"``).
 
     A learner's policy reads ``"observation"`` and the recurrent state and writes
     ``"action"`` (and ``"state_value"``, the context, ...). An env it runs in
@@ -95,11 +110,18 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
         torch.Size([400, 1])
         >>> policy.metadata["seed"]
         0
+        >>> load_policy("swingup-seed13").metadata["seed"]  # a controller shipped with the package, by name
+        13
 
     Raises:
         ValueError: naming the file, if it is not a policy file of this package.
     """
+    shipped = shipped_policies()
+    if isinstance(path, str) and path in shipped and not Path(path).exists():
+        path = shipped[path]
     path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such policy file, nor a shipped policy (shipped: {', '.join(sorted(shipped))}).")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # noqa: BLE001

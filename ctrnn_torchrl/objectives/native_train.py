@@ -50,7 +50,8 @@ def native_train_epochs(
             than one by one; the results are the same bit for bit.
 
     Returns:
-        the last epoch's losses as the loss module reports them (before that step).
+        the last epoch's losses as the loss module reports them (before that step), and under
+        ``"per_learner"`` the three loss terms of each learner (``[N]`` tensors).
     """
     lib = _native.library()
     if lib is None:
@@ -101,7 +102,11 @@ def native_train_epochs(
     optimizer._opt_called = True  # an optimizer step happened (what an lr scheduler checks)
     out = arrays["out"]
     steps = out[:, 4].sum().clamp_min(1.0)
+    per = {"loss_prediction": loss.prediction_coeff * out[:, 0] if loss.prediction_index is not None
+           else torch.zeros(n, dtype=torch.float64),
+           "loss_value": loss.value_coeff * out[:, 1], "loss_action": loss.action_coeff * out[:, 2]}
     return {
+        "per_learner": per,
         "loss_prediction": float(loss.prediction_coeff * out[:, 0].sum()) if loss.prediction_index is not None else 0.0,
         "loss_value": float(loss.value_coeff * out[:, 1].sum()),
         "loss_action": float(loss.action_coeff * out[:, 2].sum()),

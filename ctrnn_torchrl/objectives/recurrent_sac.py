@@ -92,8 +92,10 @@ class RecurrentSACLoss(SACLoss):
         >>> from torchrl.modules import ProbabilisticActor, TanhNormal
         >>> from ctrnn_torchrl.modules.cores import make_core
         >>> actor_core, critic_core = make_core("ctrnn", 1, 8, prefix="actor"), make_core("ctrnn", 1, 8, prefix="q")
+        >>> from torchrl.data import Bounded
         >>> actor = ProbabilisticActor(Mod(nn.Sequential(nn.Linear(8, 2), NormalParamExtractor()), ["actor_embed"],
-        ...                                ["loc", "scale"]), in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        ...                                ["loc", "scale"]), in_keys=["loc", "scale"], distribution_class=TanhNormal,
+        ...                            spec=Bounded(-1.0, 1.0, shape=(1,)))
         >>> class Q(nn.Module):
         ...     def __init__(self):
         ...         super().__init__()

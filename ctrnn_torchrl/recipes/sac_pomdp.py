@@ -63,13 +63,13 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 #: Settings per task. frames_per_batch: steps collected between rounds of updates (the swing-up: one
 #: 6 s trial); utd: updates per collected step; slices x slice_len: the steps of one update's batch.
 TASK_DEFAULTS = {
-    SWINGUP: dict(frames_per_batch=120, init_random_frames=2400, slices=16, slice_len=40, burn_in=10, utd=0.5,
-                  lr=1e-3, gamma=0.98, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800),
-    "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=16, slice_len=40, burn_in=10, utd=0.5,
-                        lr=1e-3, gamma=0.98, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
+    SWINGUP: dict(frames_per_batch=120, init_random_frames=2400, slices=16, slice_len=32, burn_in=8, utd=0.25,
+                  lr=1e-3, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=128, eval_every=4800),
+    "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=16, slice_len=32, burn_in=8, utd=0.25,
+                        lr=1e-3, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=128, eval_every=5000),
 }
-GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=16, slice_len=40, burn_in=10, utd=0.5,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000)
+GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=16, slice_len=32, burn_in=8, utd=0.25,
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=128, eval_every=10_000)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -122,14 +122,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error("--hide: the swing-up observes the angle alone already; --hide is for --env gym")
         args.task, args.hide = SWINGUP, []
     else:
+        if args.full_observation and args.hide:
+            parser.error("--full-observation hides nothing: drop --hide")
         try:
             args.task = gym_spec(args.env_id).id
             hide = [] if args.full_observation else (DEFAULT_HIDE.get(args.task, []) if args.hide is None else args.hide)
-            args.hide = check_hide(args.task, hide) if hide else []
+            args.hide = check_hide(args.task, hide)
         except ValueError as err:
             parser.error(f"--{'hide' if str(err).startswith('hide') else 'env-id'}: {err}")
-        if args.full_observation and args.hide:
-            parser.error("--full-observation hides nothing: drop --hide")
     for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
         if getattr(args, name) is None:
             setattr(args, name, value)
