@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictParams
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import SACLoss
 
@@ -115,6 +115,9 @@ class RecurrentSACLoss(SACLoss):
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_alpha', 'loss_qvalue']
     """
+
+    critic_core_params: TensorDictParams
+    target_critic_core_params: TensorDictParams
 
     def __init__(self, actor_network, qvalue_network, *, actor_core, critic_core, burn_in: int = 0, **kwargs):
         if not isinstance(burn_in, int) or isinstance(burn_in, bool) or burn_in < 0:
