@@ -17,7 +17,25 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from .cores import make_core
 
-__all__ = ["actor_from_spec", "tanh_actor"]
+__all__ = ["QHead", "actor_from_spec", "tanh_actor"]
+
+
+class QHead(nn.Module):
+    """``Q(features, action)``: two hidden layers of ``units`` (ReLU) on a core's features and the action.
+
+    Examples:
+        >>> q = QHead(8, 1, 16)
+        >>> q(torch.zeros(5, 8), torch.zeros(5, 1)).shape
+        torch.Size([5, 1])
+    """
+
+    def __init__(self, n_features: int, n_action: int, units: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(n_features + n_action, units), nn.ReLU(), nn.Linear(units, units),
+                                 nn.ReLU(), nn.Linear(units, 1))
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([features, action], -1))
 
 
 def tanh_actor(core, features: int, units: int, low, high) -> tuple[ProbabilisticActor, ProbabilisticActor]:

@@ -116,6 +116,7 @@ class RecurrentSACLoss(SACLoss):
         ['loss_actor', 'loss_alpha', 'loss_qvalue']
     """
 
+    critic_core: TensorDictModuleBase
     critic_core_params: TensorDictParams
     target_critic_core_params: TensorDictParams
 

@@ -65,9 +65,10 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 #: fixed chunks, each from its stored state, reset inside at an episode start); gsde: steps between noise
 #: draws (sb3's sde_sample_freq; 0: a state-independent std instead); lr/clip_schedule "linear": rl-zoo's lin_.
 TASK_DEFAULTS = {
-    "Pendulum-v1": dict(  # PendulumNoVel-v1
+    "Pendulum-v1": dict(  # PendulumNoVel-v1; lr_schedule "linear", not rl-zoo's constant: on tuning seeds
+        # 5-7 the constant rate's final policy dips (docs/ppo_pomdp.md), the linear decay steadies it
         num_envs=4, steps=1024, batch_size=128, seq_len=128, epochs=10, gamma=0.9, lmbda=0.95, lr=1e-3,
-        lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
+        lr_schedule="linear", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64),
     "CartPole-v1": dict(  # CartPoleNoVel-v1
         num_envs=8, steps=32, batch_size=256, seq_len=32, epochs=20, gamma=0.98, lmbda=0.8, lr=1e-3,

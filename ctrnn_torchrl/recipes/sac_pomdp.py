@@ -36,7 +36,6 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
@@ -52,7 +51,7 @@ from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mas
 from ..envs import check_hide, gym_spec, make_swingup_env
 from ..envs.pomdp import SWINGUP, make_task_env
 from ..learners.cli import parse_ints
-from ..modules.agents import tanh_actor
+from ..modules.agents import QHead, tanh_actor
 from ..modules.cores import KINDS, core_parameters, make_core
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
@@ -153,18 +152,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 # ----------------------------------------------------------------------------- agent
-
-
-class QHead(nn.Module):
-    """``Q(embed, action)``: two hidden layers of ``units`` (ReLU) on the core's features and the action."""
-
-    def __init__(self, n_embed: int, n_action: int, units: int):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(n_embed + n_action, units), nn.ReLU(), nn.Linear(units, units), nn.ReLU(),
-                                 nn.Linear(units, 1))
-
-    def forward(self, embed: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([embed, action], -1))
 
 
 def make_agent(kind: str, args, env) -> dict:
