@@ -90,6 +90,19 @@ def test_burn_in_steps_carry_no_gradient_into_the_losses(core):
     assert not torch.equal(loss(warmed)["loss_qvalue"], a["loss_qvalue"])
 
 
+@pytest.mark.parametrize("core", ["ctrnn", "gru"])
+def test_a_forward_leaves_the_target_core_a_separate_detached_copy(core):
+    # tensordict 0.14's to_module turned the target TensorDict's entries into Parameters on leaving
+    _, loss, batch = _slices(core, burn_in=0)
+    before = loss.target_critic_core_params.clone()
+    with torch.no_grad():
+        loss.critic_core_params.apply(lambda p: p.add_(1.0))
+    loss(batch)
+    target = loss.target_critic_core_params
+    assert not any(v.requires_grad for v in target.values(True, True))
+    assert (target == before).all()
+
+
 def test_the_actor_loss_does_not_train_the_critic_core_and_the_target_core_soft_updates():
     from torchrl.objectives import SoftUpdate
 

@@ -149,7 +149,9 @@ class RecurrentSACLoss(SACLoss):
         actor = scan_core(self.actor_core, seq, b)
         with self.critic_core_params.to_module(self.critic_core):
             critic = scan_core(self.critic_core, seq, b)
-        with torch.no_grad(), self.target_critic_core_params.to_module(self.critic_core):
+        # .data: tensordict 0.14's to_module, on leaving, turns the entries of the TensorDict it swapped in
+        # into Parameters that require grad (SoftUpdate then refuses them); a detached view leaves them be
+        with torch.no_grad(), self.target_critic_core_params.data.to_module(self.critic_core):
             target = scan_core(self.critic_core, seq, b)
         a_key, q_key = self.actor_core.out_keys[0], self.critic_core.out_keys[0]
         td = tensordict[:, b:].clone(False)
