@@ -47,7 +47,8 @@ def test_fused_with_stacked_learners():
         torch.testing.assert_close(b, a, atol=1e-12, rtol=0)
 
 
-@pytest.mark.parametrize("extra", [{}, {"recompute_targets": False}, {"prediction_index": None}])
+@pytest.mark.parametrize("extra", [{}, {"recompute_targets": False}, {"prediction_index": None}, {"td_lambda": 0.8},
+                                   {"td_lambda": 1.0, "recompute_targets": False}])
 def test_native_training_has_the_loss_modules_gradients(extra):
     """One kernel epoch with Adam's beta1 = 0 and lr = 0 leaves the gradient in exp_avg: compare with autograd."""
     from ctrnn_torchrl.objectives import CTRNNActorCriticLoss
@@ -64,7 +65,7 @@ def test_native_training_has_the_loss_modules_gradients(extra):
         "observation": torch.rand(n, m, t, 1, dtype=torch.float64), ("next", "observation"): torch.rand(n, m, t, 1, dtype=torch.float64),
         "action": torch.rand(n, m, t, 1, dtype=torch.float64) * 4 - 2, ("next", "reward"): torch.rand(n, m, t, 1, dtype=torch.float64),
         "state_value": torch.rand(n, m, t, 1, dtype=torch.float64), "mask": mask}, [n, m, t])
-    kwargs = {k: v for k, v in extra.items() if k in ("prediction_index",)}
+    kwargs = {k: v for k, v in extra.items() if k in ("prediction_index", "td_lambda")}
     loss = CTRNNActorCriticLoss(cells[0], phi=torch.tensor([20.0, 50.0, 80.0]), tau_value=torch.tensor([10.0, 5.0, 10.0]),
                                 recompute_targets=extra.get("recompute_targets", True), action_coeff=3.0,
                                 ensemble_params=params, **kwargs)
@@ -92,7 +93,8 @@ def test_learners_in_simd_lanes_compute_what_they_compute_one_by_one():
     from ctrnn_torchrl.envs.native import cell_weights
     from ctrnn_torchrl.objectives.native_train import native_train_epochs
 
-    learners = BatchedLearners(list(range(18)), LearnerConfig(epochs=2, train_trials=4, trials_per_update=2))
+    learners = BatchedLearners(list(range(18)), LearnerConfig(epochs=2, train_trials=4, trials_per_update=2,
+                                                              td_lambda=0.7))
     for _ in range(3):
         learners.update()
     batch = learners._training_batch()

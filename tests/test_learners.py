@@ -200,3 +200,99 @@ def test_the_balance_test_needs_an_env_with_the_true_angle():
     with pytest.raises(ValueError, match=r"keep_balance.*\('truth', 'theta'\)"):
         BatchedLearners([0], LearnerConfig(max_steps=200, keep_balance=True), env_factory=factory)
     BatchedLearners([0], LearnerConfig(max_steps=200), env_factory=factory)  # without them it runs
+
+
+def _trained(config, seeds, updates=2):
+    learners = BatchedLearners(seeds, config)
+    for _ in range(updates):
+        learners.update()
+    return learners
+
+
+def test_exploit_copies_the_best_learners_state_all_but_its_noise_stream():
+    config = SMALL.replace(population_size=4, exploit_fraction=0.25, trials_per_update=2)
+    settings = [{"phi": 20.0}, {"phi": 30.0, "train_trials": 2}, {"phi": 80.0, "sigma_start": 0.3}, {"phi": 40.0}]
+    learners = BatchedLearners([0, 1, 2, 3], config, settings)
+    for _ in range(2):
+        learners.update()
+    before = learners.params.clone()
+    adam = {id(p): {k: v.clone() for k, v in s.items()} for p, s in learners.optimizer.state.items()}
+    noise = [g.get_state() for g in learners.generators]
+    # hand-made scores: learner 2 is the best, learner 1 the worst, none at the level left alone
+    score, level = torch.tensor([5.0, 1.0, 9.0, 3.0], dtype=torch.float64), torch.zeros(4, dtype=torch.int64)
+    events = learners._exploit(score, level, done=1)
+    assert [(target, source) for _, target, source in events] == [(1, 2)] and learners.exploits == events
+    for key, value in learners.params.items(True, True):
+        assert torch.equal(value[1], before.get(key)[2]), key  # the worst now holds the best's weights
+        for k in (0, 2, 3):
+            assert torch.equal(value[k], before.get(key)[k]), key  # the others are untouched
+    for p, s in learners.optimizer.state.items():
+        for name, v in s.items():
+            if v.dim():
+                assert torch.equal(v[1], adam[id(p)][name][2]) and torch.equal(v[0], adam[id(p)][name][0])
+    assert torch.equal(learners.buffers[1].all_trials()["total_reward"], learners.buffers[2].all_trials()["total_reward"])
+    assert learners.buffers[1].best_total == learners.buffers[2].best_total
+    # its per-learner settings are the source's (in the loss too), the others' their own
+    assert learners.schedules.phi.tolist() == [20.0, 80.0, 80.0, 40.0] and learners.loss.phi.flatten()[1] == 80.0
+    assert learners.configs[1] == learners.configs[2] and learners.configs[1].train_trials == 4  # not 2
+    for name in ("tau_value", "sigma_start", "sigma_end", "sigma_decay_trials"):
+        assert torch.equal(getattr(learners.schedules, name)[1], getattr(learners.schedules, name)[2])
+    # its own noise stream: the copy explores on its own
+    assert all(torch.equal(g.get_state(), s) for g, s in zip(learners.generators, noise))
+    # a learner at the level left alone is not replaced, nor one no worse than the best
+    assert learners._exploit(score, torch.ones(4, dtype=torch.int64), done=1) == []
+    assert learners._exploit(torch.ones(4, dtype=torch.float64), level, done=1) == []
+
+
+def test_a_population_computes_bit_for_bit_what_it_computes_alone():
+    """Populations of a batch are independent: learners 2-3 of a batch of two populations are the population alone."""
+    config = SMALL.replace(population_size=2, exploit_every=4, trials_per_update=2)
+    batched, alone = BatchedLearners([0, 1, 2, 3], config), BatchedLearners([2, 3], config)
+    copies = 0
+    for _ in range(6):
+        a, b = batched.update(), alone.update()
+        assert torch.equal(a["returns"][2:], b["returns"])
+        copies += len(b["exploits"])
+        assert [(t, s) for _, t, s in a["exploits"] if t >= 2] == [(t + 2, s + 2) for _, t, s in b["exploits"]]
+    assert copies >= 1
+    for key, value in batched.params.items(True, True):
+        assert torch.equal(value[2:], alone.params.get(key)), key
+    torch.testing.assert_close(batched.schedules.phi[2:], alone.schedules.phi, rtol=0, atol=0)
+    # a resumed population goes on as the uninterrupted one
+    resumed = BatchedLearners([2, 3], config)
+    resumed.load_state_dict(alone.state_dict())
+    assert torch.equal(resumed.update()["returns"], alone.update()["returns"])
+    # what is left over is the last population; a population of one is a learner alone
+    assert BatchedLearners([0, 1, 2], config).populations == [[0, 1], [2]]
+    single, plain = BatchedLearners([5], config), BatchedLearners([5], config.replace(population_size=1))
+    for _ in range(3):
+        assert torch.equal(single.update()["returns"], plain.update()["returns"])
+
+
+def test_keep_robust_undoes_an_update_that_loses_the_20_s_balance():
+    learners = _trained(SMALL.replace(keep_balance=True, keep_robust=True), [0, 1], updates=1)
+    evaluation = learners.evaluate()
+    yes = torch.tensor([True, True])
+    learners._kept = None
+    _, balanced, robust = learners._keep_balance(evaluation, yes, yes)  # both robust: kept at level 2
+    kept = learners.params.clone()
+    with torch.no_grad():
+        learners.params["w_out"].add_(0.5)  # an update
+    _, balanced, robust = learners._keep_balance(evaluation, yes, torch.tensor([False, True]))
+    assert balanced.tolist() == [True, True] and robust.tolist() == [True, True]
+    assert torch.equal(learners.params["w_out"][0], kept["w_out"][0])  # learner 0 lost its 20 s balance: undone
+    assert not torch.equal(learners.params["w_out"][1], kept["w_out"][1])  # learner 1 kept its new network
+    # keep_balance alone judges by the 6 s test: the same update is kept
+    plain = _trained(SMALL.replace(keep_balance=True), [0], updates=1)
+    plain._kept = None
+    plain._keep_balance(evaluation[:1], yes[:1])
+    with torch.no_grad():
+        plain.params["w_out"].add_(0.5)
+    after = plain.params["w_out"].clone()
+    plain._keep_balance(evaluation[:1], yes[:1])
+    assert torch.equal(plain.params["w_out"], after)
+    # the update's results: the 6 s trial and whether the 20 s one is robust
+    result = learners.update()
+    assert result["evaluation"].shape == (2, 120) and result["robust"].shape == (2,)
+    with pytest.raises(ValueError, match="keep_robust"):
+        LearnerConfig(keep_robust=True)

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 
 from ctrnn_torchrl.modules import CTRNNCell
-from ctrnn_torchrl.objectives import ContinuousTDEstimator, CTRNNActorCriticLoss, continuous_td_error
+from ctrnn_torchrl.objectives import ContinuousTDEstimator, CTRNNActorCriticLoss, continuous_td_error, lambda_advantage
 
 
 def test_eq5_on_a_four_step_trajectory_by_hand():
@@ -29,6 +29,48 @@ def test_padding_is_terminal_and_contributes_nothing():
     mask = torch.tensor([True, True, False, False])
     got = continuous_td_error(value, reward, mask, tau_value=4.0)
     torch.testing.assert_close(got, torch.tensor([0.75 * 0.4 - 0.2, 0.25 * 0.4 - 0.4, 0.0, 0.0]))
+
+
+def test_the_lambda_return_by_hand():
+    # the trial of the test above: tau = 4 (discount 3/4, rewards scaled by 1/4), V[4] = 0, lambda = 1/2
+    value = torch.tensor([0.2, 0.4, 0.6, 0.8])
+    reward = torch.tensor([0.0, 0.4, 0.8, 1.0])
+    ones = torch.ones(4, dtype=torch.bool)
+    r_hat = continuous_td_error(value, reward, ones, tau_value=4.0)
+    # G[t] = r[t]/4 + 3/4 ((1 - lambda) V[t+1] + lambda G[t+1]), G[3] = r[3]/4: the lambda-return, by hand
+    g3 = 0.25 * 1.0
+    g2 = 0.25 * 0.8 + 0.75 * (0.5 * 0.8 + 0.5 * g3)
+    g1 = 0.25 * 0.4 + 0.75 * (0.5 * 0.6 + 0.5 * g2)
+    g0 = 0.25 * 0.0 + 0.75 * (0.5 * 0.4 + 0.5 * g1)
+    got = lambda_advantage(r_hat, ones, tau_value=4.0, lmbda=0.5)
+    torch.testing.assert_close(got + value, torch.tensor([g0, g1, g2, g3]))
+    # lambda = 0 is TD(0); lambda = 1 the discounted reward to come (Monte Carlo) less V
+    torch.testing.assert_close(lambda_advantage(r_hat, ones, tau_value=4.0, lmbda=0.0), r_hat)
+    to_come = torch.tensor([sum(0.25 * reward[s] * 0.75 ** (s - t) for s in range(t, 4)) for t in range(4)])
+    torch.testing.assert_close(lambda_advantage(r_hat, ones, tau_value=4.0, lmbda=1.0) + value, to_come)
+    # padding: a trial that ended after two steps, its end terminal, nothing past it
+    mask = torch.tensor([True, True, False, False])
+    short = lambda_advantage(continuous_td_error(value, reward, mask, tau_value=4.0), mask, tau_value=4.0, lmbda=0.5)
+    torch.testing.assert_close(short, torch.tensor([0.75 * 0.4 - 0.2 + 0.375 * (0.25 * 0.4 - 0.4), 0.25 * 0.4 - 0.4, 0, 0]))
+
+
+def test_the_loss_with_td_lambda_gates_and_targets_by_the_advantage():
+    cell = CTRNNCell(1, 4, 1, 3, feedback=(1, 2))
+    trials = _trials()
+    loss = CTRNNActorCriticLoss(cell, phi=50.0, tau_value=4.0, td_lambda=0.5, recompute_targets=False)
+    out = loss(trials)
+    with torch.no_grad():
+        values, _, _ = cell.scan(trials["observation"], trials["observation"].new_zeros(2, cell.state_size))
+    stored = trials["state_value"].squeeze(-1)
+    adv = lambda_advantage(continuous_td_error(stored, trials["next", "reward"].squeeze(-1), trials["mask"], tau_value=4.0),
+                           trials["mask"], tau_value=4.0, lmbda=0.5)
+    v = values[..., 1]
+    torch.testing.assert_close(out["loss_value"], (0.5 * (v - stored - adv) ** 2).mean(), rtol=1e-5, atol=1e-7)
+    u = (trials["action"].squeeze(-1) + 2) / 4
+    gate = torch.sigmoid(50.0 * adv)
+    torch.testing.assert_close(out["loss_action"], (0.5 * gate * (values[..., 2] - u) ** 2).mean(), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="td_lambda"):
+        CTRNNActorCriticLoss(cell, td_lambda=1.5)
 
 
 def test_estimator_writes_td_error_and_eq12_target():

@@ -226,6 +226,8 @@ def test_an_unreadable_checkpoint_is_refused_naming_the_file(tmp_path, content):
     (["--max-trials", "0"], "--max-trials"),
     (["--max-trials", "1"], "--max-trials 1: less than one update, which runs trials_per_update=8"),
     (["--max-trials", "3", "--set", "trials_per_update=4"], "at least 4"),
+    (["--set", "keep_robust=True", "keep_balance=False"], "keep_robust"),
+    (["--preset", "population", "--seeds", "0-2", "--sweep", "phi=20,50"], "two settings in one population"),
 ])
 def test_bad_input_is_an_argparse_error_before_any_folder_is_made(tmp_path, capsys, argv, flag):
     out = tmp_path / "never"

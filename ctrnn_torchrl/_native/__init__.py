@@ -73,7 +73,7 @@ class Train(ctypes.Structure):
     """The settings and arrays of ``train_epochs``."""
 
     _fields_ = (_fields(_I, "epochs predicted prediction_unit value_unit action_unit")
-                + _fields(_D, "prediction_coeff value_coeff action_coeff dt")
+                + _fields(_D, "prediction_coeff value_coeff action_coeff dt td_lambda")
                 + _fields(_P, "phi tau_value obs next_obs u_real reward value0 mask")
                 + [("moment1", Net), ("moment2", Net)] + _fields(_D, "lr beta1 beta2 eps step0") + [("out", _P)])
 

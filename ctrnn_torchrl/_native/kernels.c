@@ -56,7 +56,7 @@ typedef struct {
 typedef struct {
     int64_t epochs, predicted;                           /* P entries of the observation predicted */
     int64_t prediction_unit, value_unit, action_unit;    /* prediction_unit -1: no prediction loss */
-    double prediction_coeff, value_coeff, action_coeff, dt;
+    double prediction_coeff, value_coeff, action_coeff, dt, td_lambda; /* td_lambda 0: TD(0) */
     const void *phi, *tau_value;                         /* [E] */
     const void *obs, *next_obs, *u_real, *reward, *value0; /* [.., I], [.., P], [..] x 3; value0 NULL: recomputed */
     const uint8_t *mask;
@@ -641,7 +641,8 @@ static void FN(scatter)(int L, int l, int64_t e, const Shape *n, const Net *net,
 
 /* Eq. 5's TD error r_hat on the values (the network's, or value0's), Eq. 12's target V + r_hat and Eq. 13's gate
  * sigma(phi r_hat): the gradients of the three losses, each a mean over the lane's valid steps, with respect to
- * the activations; and the losses, the sum of r_hat and the largest V. */
+ * the activations; and the losses, the sum of r_hat and the largest V. With td_lambda > 0 the TD(lambda)
+ * advantage A[t] = r_hat[t] + (1 - dt/tau_value) td_lambda A[t+1] (0 past a trial's end) stands for r_hat. */
 INLINE void FN(loss)(const int L, const Shape *n, const Train *tr, const FN(Work) *wk) {
     const int64_t T = n->steps, MT = n->trials * T, S = n->units, P = tr->predicted;
     const int64_t pi = tr->prediction_unit, vi = tr->value_unit, ai = tr->action_unit;
@@ -656,6 +657,15 @@ INLINE void FN(loss)(const int L, const Shape *n, const Train *tr, const FN(Work
             const REAL v = (v0 ? V(v0, i) : V(act, i * S + vi)) * m;
             const REAL vn = last ? (REAL)0 : (v0 ? V(v0, i + 1) : V(act, (i + 1) * S + vi)) * V(mk, i + 1);
             V(td, i) = (((REAL)1 - V(wk->kk, 0)) * vn + V(wk->kk, 0) * V(wk->rw, i) * m - v) * m;
+        }
+    }
+    if (tr->td_lambda != 0.0) {
+        for (int64_t i = MT - 1; i >= 0; i--) {
+            if (i % T == T - 1) continue; /* a trial's last step: nothing comes after it */
+            LANES {
+                const REAL decay = ((REAL)1 - V(wk->kk, 0)) * (REAL)tr->td_lambda;
+                V(td, i) = (V(td, i) + decay * V(td, i + 1)) * V(mk, i);
+            }
         }
     }
     LANES {

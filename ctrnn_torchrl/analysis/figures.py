@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-__all__ = ["learning_curve", "phase_portraits", "time_course", "context_vs_speed"]
+__all__ = ["learning_curve", "phase_portraits", "time_course", "context_vs_speed", "best_context_unit"]
 
 DT = 0.05  # seconds per control step (Sec. 3)
 
@@ -112,3 +112,39 @@ def context_vs_speed(trials: Sequence[tuple[str, TensorDictBase]], path: str | o
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle("Figs. 8-11. Time course of context activation and rotational speed")
     _save(fig, path)
+
+
+def best_context_unit(trials: Sequence[tuple[str, TensorDictBase]], path: str | os.PathLike, *, columns: int = 4) -> None:
+    """The context unit most correlated with the hidden speed, against it: one panel a trial (Sec. 4's claim).
+
+    Each panel plots that unit's activation against the true θ̇ over the trial's
+    valid steps, coloured by time, with its Pearson r and the linear R² of θ̇ on
+    θ and all the context units (``metrics.json``'s ``context_speed_corr`` and
+    ``speed_r2``).
+    """
+    from .metrics import linear_r2, pearson
+
+    rows = -(-len(trials) // columns)
+    width = min(columns, len(trials))
+    fig, axes = plt.subplots(rows, width, figsize=(3.2 * width, 3.0 * rows), squeeze=False, layout="constrained")
+    for ax in axes.flat[len(trials):]:
+        ax.set_visible(False)
+    sc = None
+    for ax, (label, trial) in zip(axes.flat, trials):
+        n = int(trial.get("mask").sum())
+        context = trial.get("ctrnn_context")[:n]
+        theta = trial.get(("next", "truth", "theta"))[:n]
+        speed = trial.get(("next", "truth", "theta_dot"))[:n].squeeze(-1)
+        corr = pearson(context, speed)
+        best = int(corr.abs().nan_to_num(0.0).argmax())
+        r2 = linear_r2(torch.cat([theta, context], -1), speed)
+        s = _series(trial)
+        sc = ax.scatter(s["theta_dot"], s["context"][:, best], c=s["t"], cmap="viridis", s=6)
+        ax.set(xlabel="θ̇ [deg/s]", ylabel=f"context {best + 1}", ylim=(0, 1),
+               title=f"{label}\nr = {float(corr[best]):.2f}, R² (θ + context) = {r2:.2f}")
+        ax.title.set_fontsize(8)
+    if sc is not None:
+        fig.colorbar(sc, ax=axes.ravel().tolist(), label="time [s]", pad=0.01)
+    fig.suptitle("The context unit most correlated with θ̇", fontsize=9 if width == 1 else 11)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

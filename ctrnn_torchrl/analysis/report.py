@@ -74,6 +74,10 @@ class LearnerRecord:
         self.kept_balance = False
         self.robust_balance: bool | None = None
         self.robust_return: float | None = None
+        # with keep_robust: the trials collected when a noise-free trial was first robust (20 s)
+        self.first_robust_trial: int | None = None
+        # in a population: each exploit step that replaced this learner's state, (trials, source)
+        self.exploits: list[tuple[int, str]] = []
 
     @property
     def success(self) -> bool:
@@ -120,13 +124,17 @@ class LearnerRecord:
                 self.snapshots.pop("last trial", None)
         self.best_return = max(self.best_return, ret)
 
-    def record_eval(self, trials: int, trial: TensorDictBase, params, wall: float, eval_s: float = 0.0) -> bool:
+    def record_eval(self, trials: int, trial: TensorDictBase, params, wall: float, eval_s: float = 0.0, *,
+                    robust: bool | None = None) -> bool:
         """Adds the noise-free trial ``[T]`` of the learner's network after ``trials`` trials; returns ``balanced``.
 
         ``params`` are that network's parameters (kept, as a copy, if it is the
-        best so far: the first balanced network, else the best return).
+        best so far: the first balanced network, else the best return);
+        ``robust``, where the update ran the 20 s test, its outcome.
         """
         ret, balanced, hold = _trial_scores(trial)
+        if robust and balanced and self.first_robust_trial is None:
+            self.first_robust_trial = trials
         self.evals.append((trials, ret, balanced))
         self.eval_s += eval_s
         first = balanced and not self.learned_balance
@@ -141,6 +149,10 @@ class LearnerRecord:
         self.eval_success = bool(hold)
         self.snapshots["last eval"] = trial.clone()
         return balanced
+
+    def record_exploit(self, trials: int, source: str) -> None:
+        """An exploit step after ``trials`` trials: this learner took learner ``source``'s state."""
+        self.exploits.append((trials, source))
 
     def record_robust(self, trial: TensorDictBase, *, last: int) -> None:
         """Scores a long noise-free trial of the final network (the robust balance: its last ``last`` steps)."""
@@ -182,6 +194,7 @@ class LearnerRecord:
         corr = pearson(context, theta_dot).tolist() if context.shape[-1] else []
         theta = trial.get(("next", "truth", "theta"))[:n]
         r2 = {"theta": linear_r2(theta, theta_dot), "theta_context": linear_r2(torch.cat([theta, context], -1), theta_dot)}
+        final = _context_numbers(self.snapshots["last eval"]) if "last eval" in self.snapshots else None
         return {
             "name": self.name,
             "seed": self.seed,
@@ -193,6 +206,8 @@ class LearnerRecord:
             "eval_return": self.eval_return,
             "best_eval_return": _finite(self.best_eval_return),
             "robust_return": self.robust_return,
+            "first_robust_trial": getattr(self, "first_robust_trial", None),
+            "exploits": [{"trial": t, "source": s} for t, s in getattr(self, "exploits", [])],
             "success": self.success,
             "success_trial": self.success_trial,
             "success_trial_total": self.success_trial_total,
@@ -212,6 +227,9 @@ class LearnerRecord:
             "context_speed_corr": [_finite(c) for c in corr],
             # Linear least squares of the true speed on theta alone and on theta with the context units.
             "speed_r2": {k: _finite(v) for k, v in r2.items()},
+            # the same two numbers on the last update's noise-free trial (the network at the end)
+            "final_context_speed_corr": None if final is None else final[0],
+            "final_speed_r2": None if final is None else final[1],
             "analysed_trial": label,
             "wall_s": self.wall_s,
             "collect_s": self.collect_s,
@@ -219,6 +237,16 @@ class LearnerRecord:
             "eval_s": self.eval_s,
             "config": dataclasses.asdict(self.config),
         }
+
+
+def _context_numbers(trial: TensorDictBase) -> tuple[list, float | None]:
+    """``(context_speed_corr, speed_r2 on theta + context)`` of one noise-free trial ``[T]``."""
+    n = int(trial.get("mask").sum())
+    theta_dot = trial.get(("next", "truth", "theta_dot")).squeeze(-1)[:n]
+    context = trial.get("ctrnn_context")[:n]
+    theta = trial.get(("next", "truth", "theta"))[:n]
+    corr = pearson(context, theta_dot).tolist() if context.shape[-1] else []
+    return [_finite(c) for c in corr], _finite(linear_r2(torch.cat([theta, context], -1), theta_dot))
 
 
 def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike, *, figures_too: bool = True) -> dict:
@@ -239,6 +267,7 @@ def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike, *, figu
     label, key = record.key_trial()
     figures.time_course(key, out / "time_course.png", label=f"({label})")
     figures.context_vs_speed(trials, out / "context_vs_speed.png")
+    figures.best_context_unit([(label, key)], out / "best_context_unit.png", columns=1)
     return metrics
 
 
@@ -281,6 +310,9 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
     n = len(records)
     text = "\n".join(rows) + "\n\n" + _counts(records) + "\n"
     text += "\n" + _by_setting(groups)
+    size = getattr(config, "population_size", 1) if config is not None else 1
+    if size > 1 and len(records) > 1:
+        text += "\n" + _by_population(records, size)
     if config is not None:
         text += f"\nConfig: `{dataclasses.asdict(config)}`\n"
     del n
@@ -310,6 +342,27 @@ def _counts(records: list[LearnerRecord]) -> str:
         text += f" Robust (20 s noise-free, the last 15 s balanced): {sum(robust)} of {len(robust)}."
     text += f" Noisy hold (the paper's test): {sum(r.success for r in records)} of {n}."
     return text
+
+
+def _by_population(records: list[LearnerRecord], size: int) -> str:
+    """One row per population (``size`` consecutive learners): its successes and what each cost."""
+    rows = [
+        "| population | learned balance | first balance (trial) | robust | copies | trials per robust learner "
+        "| trials per learned balance |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for p in range(0, len(records), size):
+        group = records[p : p + size]
+        learned = [r.learned_balance_trial for r in group if r.learned_balance]
+        robust = sum(bool(r.robust_balance) for r in group)
+        trials = sum(len(r.returns) for r in group)
+        rows.append(
+            f"| {group[0].name}-{group[-1].name} | {len(learned)}/{len(group)} | {min(learned) if learned else '-'} "
+            f"| {robust}/{len(group)} | {sum(len(getattr(r, 'exploits', [])) for r in group)} "
+            f"| {trials / robust if robust else '-':{'.0f' if robust else ''}} "
+            f"| {trials / len(learned) if learned else '-':{'.0f' if learned else ''}} |"
+        )
+    return "\n".join(rows) + "\n"
 
 
 def _yes(value) -> str:

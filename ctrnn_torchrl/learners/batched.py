@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
 from .. import _native
-from ..analysis.metrics import is_balanced, is_hold, trial_mask
+from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, is_hold, trial_mask
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env, swingup_env_kwargs
 from ..envs.native import cell_weights, native_rollout, rollout_layout, swingup_kernel_env
@@ -95,8 +95,17 @@ class BatchedLearners:
             not depend on its batch-mates.
         evaluate_every_update: after every update, run each learner's network
             noise-free from rest (:meth:`evaluate`) and return it with the
-            update's results (``"evaluation"``, ``"balanced"``); always on with
-            ``config.keep_balance``.
+            update's results (``"evaluation"``, ``"balanced"``; with
+            ``config.keep_robust`` the run lasts 20 s and ``"robust"`` is
+            returned too); always on with ``config.keep_balance`` and with
+            populations (``config.population_size`` > 1).
+
+    With ``config.population_size`` P > 1 the batch is populations of P
+    consecutive learners (the last one holds what is left, ``N mod P``; a
+    population of one is a learner alone); every ``config.exploit_every``
+    trials each population's worst learners copy the state of its best
+    (:meth:`_exploit`): a learner's numbers then depend on its population's
+    members, never on another population's.
 
     Examples:
         >>> learners = BatchedLearners([0, 1], LearnerConfig(epochs=2))
@@ -130,6 +139,7 @@ class BatchedLearners:
         self.native = self._kernel_env is not None
         self._eval_envs: dict[int, EnvBase] = {}
         self._kept: list | None = None  # keep_balance: each learner's last balanced (params, Adam moments, trial)
+        self._make_populations()
         self._make_loss_and_optimizer()
         self.buffers = [
             ConsolidationReplayBuffer(capacity=config.capacity, ratio=config.threshold_ratio,
@@ -157,7 +167,11 @@ class BatchedLearners:
         if spec.shape[-1:] != (1,):
             raise ValueError(f"the learners drive a one-dimensional action, the env's is of shape {tuple(spec.shape)}.")
         self.action_range = (float(spec.space.low.min()), float(spec.space.high.max()))
+        if self.config.keep_robust and not self._default_env and self.config.max_steps < ROBUST_STEPS:
+            raise ValueError(f"keep_robust runs noise-free trials of {ROBUST_STEPS} steps, which needs the default "
+                             f"swing-up env (or an env_factory's trials of config.max_steps >= {ROBUST_STEPS} steps).")
         needs_truth = [name for name, on in (("keep_balance", self.config.keep_balance),
+                                             ("population_size", self.config.population_size > 1),
                                              ("evaluate_every_update", self.evaluate_every_update)) if on]
         if needs_truth and ("truth", "theta") not in self.env.observation_spec.keys(True, True):
             raise ValueError(
@@ -195,7 +209,8 @@ class BatchedLearners:
         self.loss = CTRNNActorCriticLoss(
             self.module, phi=self.schedules.phi, tau_value=self.schedules.tau_value, action_low=low,
             action_high=high, prediction_coeff=config.prediction_coeff, value_coeff=config.value_coeff,
-            action_coeff=config.action_coeff, recompute_targets=config.recompute_targets, prediction_index=0,
+            action_coeff=config.action_coeff, recompute_targets=config.recompute_targets, td_lambda=config.td_lambda,
+            prediction_index=0,
             **self._units, ensemble_params=self.params, fused=True,
         )
         self.optimizer = torch.optim.Adam(self.params.parameters(), lr=config.lr)
@@ -204,6 +219,19 @@ class BatchedLearners:
             self.optimizer, start_factor=1.0, end_factor=(config.lr_end or config.lr) / config.lr,
             total_iters=config.lr_decay_trials,
         )
+
+    def _make_populations(self) -> None:
+        """Populations of ``population_size`` consecutive learners: each one's generator and scores."""
+        size = self.config.population_size
+        #: The populations, as lists of learner indices: ``population_size`` consecutive learners each, the rest last.
+        self.populations = [list(range(p, min(p + size, self.n))) for p in range(0, self.n, size)]
+        # one generator per population, seeded by its first learner: its exploit draws are its own
+        self.population_generators = [torch.Generator().manual_seed(20_000_003 + self.seeds[members[0]])
+                                      for members in self.populations] if size > 1 else []
+        self._score_sum = torch.zeros(self.n, dtype=torch.float64)  # noise-free returns since the last exploit
+        self._score_count = 0
+        #: The exploit steps so far: ``(trial, target, source)``, learner indices.
+        self.exploits: list[tuple[int, int, int]] = []
 
     def _native_train_ok(self) -> bool:
         """Whether the native kernels can run the epochs: plain Adam on the five weights, the fused loss."""
@@ -225,7 +253,9 @@ class BatchedLearners:
         ``[N, K]`` with ``trials_per_update`` K > 1), the ``rollout``, the
         ``losses``, the seconds spent (``collect_s``, ``train_s``) and, with
         ``evaluate_every_update`` or ``keep_balance``, each network's noise-free
-        ``evaluation``, whether it is ``balanced``, and ``eval_s``. :attr:`trial`
+        ``evaluation``, whether it is ``balanced``, and ``eval_s``; with
+        ``keep_robust`` whether its 20 s run is ``robust``; with populations the
+        update's ``exploits`` (:meth:`_population_step`). :attr:`trial`
         advances by K; the noise and learning-rate schedules count trials.
         """
         t0 = time.perf_counter()
@@ -241,14 +271,33 @@ class BatchedLearners:
         holds = is_hold(reward, mask, rollout.get(("next", "terminated")).squeeze(-1), max_steps=self.config.max_steps)
         out = {"returns": (reward * mask).sum(-1), "stored": stored, "holds": holds, "rollout": rollout,
                "losses": losses, "collect_s": t1 - t0, "train_s": t2 - t1}
-        if self.evaluate_every_update or self.config.keep_balance:
+        populations = self.config.population_size > 1
+        if self.evaluate_every_update or self.config.keep_balance or populations:
             t3 = time.perf_counter()
-            evaluation = self.evaluate()
+            evaluation, robust = self._evaluations()
             balanced = self.balanced(evaluation)
             if self.config.keep_balance:
-                evaluation, balanced = self._keep_balance(evaluation, balanced)
+                evaluation, balanced, robust = self._keep_balance(evaluation, balanced, robust)
+            if populations:
+                out["exploits"] = self._population_step(evaluation, balanced, robust)
             out.update(evaluation=evaluation, balanced=balanced, eval_s=time.perf_counter() - t3)
+            if robust is not None:
+                out["robust"] = robust
         return out
+
+    def _evaluations(self) -> tuple[TensorDictBase, torch.Tensor | None]:
+        """The update's noise-free trial of every network, ``[N, max_steps]``, and with ``keep_robust``
+        whether it is robust: one run of 20 s from rest, whose first ``max_steps`` steps are the trial."""
+        if not self.config.keep_robust:
+            return self.evaluate(), None
+        steps = max(ROBUST_STEPS, self.config.max_steps)
+        raw = self._evaluate_raw(steps)
+        evaluation = self._trials(raw[..., : self.config.max_steps].clone())
+        long = self._trials(raw)
+        theta = long.get(("next", "truth", "theta")).squeeze(-1)
+        robust = is_balanced(theta, long.get("mask"), long.get(("next", "terminated")).squeeze(-1),
+                             last=min(ROBUST_LAST, steps))
+        return evaluation, robust
 
     run_trial = update  # the name of earlier versions
 
@@ -328,12 +377,15 @@ class BatchedLearners:
         steps = self.config.max_steps if steps is None else int(steps)
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}.")
+        return self._trials(self._evaluate_raw(steps))
+
+    @torch.no_grad()
+    def _evaluate_raw(self, steps: int) -> TensorDictBase:
+        """The rollout of :meth:`evaluate`, before :meth:`_trials`."""
         if self.native:
             spec = {**self._kernel_env, "batch_size": (self.n,), "max_steps": steps}
-            rollout = self._rollout(None, spec, steps, self._noise_free_policy, torch.zeros(self.n, 1))
-        else:
-            rollout = self._rollout(self._eval_env(steps), None, steps, self._noise_free_policy, None)
-        return self._trials(rollout)
+            return self._rollout(None, spec, steps, self._noise_free_policy, torch.zeros(self.n, 1))
+        return self._rollout(self._eval_env(steps), None, steps, self._noise_free_policy, None)
 
     def _eval_env(self, steps: int) -> EnvBase:
         """The env of ``N`` pendulums, one per learner, for :meth:`evaluate` (built once per length)."""
@@ -377,28 +429,129 @@ class BatchedLearners:
             raise KeyError("the balance test reads the true angle ('next', 'truth', 'theta'): the env has none.")
         return is_balanced(theta.squeeze(-1), trials.get("mask"), trials.get(("next", "terminated")).squeeze(-1))
 
-    def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor):
+    def _keep_balance(self, evaluation: TensorDictBase, balanced: torch.Tensor, robust: torch.Tensor | None = None):
         """``keep_balance``: undo an update that loses a learner's noise-free balance.
 
         Each learner keeps a copy of its best network: the latest balanced one,
         else the best by noise-free return. An update after which a learner
         that had balanced no longer does is undone: its weights and Adam
         moments go back to the kept copy, whose noise-free trial is reported
-        for that update.
+        for that update. With ``robust`` (``keep_robust``) the levels are
+        three: robust (balanced over the last 15 s of 20 s), balanced, neither;
+        an update that lowers the level of a learner that had balanced is undone,
+        and the kept copy is the latest network of the highest level reached.
         """
         if self._kept is None:
             self._kept = [None] * self.n
         evaluation, balanced = evaluation.clone(), balanced.clone()
+        level = balanced.to(torch.int64)
+        if robust is not None:
+            robust = robust.clone()
+            level = level + (balanced & robust).to(torch.int64)
         reward = evaluation.get(("next", "reward")).squeeze(-1)
-        score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * balanced.to(reward.dtype)
+        score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * level.to(reward.dtype)
         for k, kept in enumerate(self._kept):
-            if kept is not None and kept["balanced"] and not balanced[k]:
+            kept_level = kept.get("level", int(kept["balanced"])) if kept is not None else 0
+            if kept_level >= 1 and int(level[k]) < kept_level:
                 self._restore(k, kept)
                 evaluation[k], balanced[k] = kept["trial"], kept["balanced"]
-            elif balanced[k] or float(score[k]) >= (kept["score"] if kept is not None else -float("inf")):
+                if robust is not None:
+                    robust[k] = kept_level == 2
+            elif (int(level[k]) >= 1 and int(level[k]) >= kept_level) or float(score[k]) >= (
+                    kept["score"] if kept is not None else -float("inf")):
                 self._kept[k] = {"params": self.params[k].detach().clone(), "moments": self._moments(k),
-                                 "trial": evaluation[k].clone(), "score": float(score[k]), "balanced": bool(balanced[k])}
-        return evaluation, balanced
+                                 "trial": evaluation[k].clone(), "score": float(score[k]), "balanced": bool(balanced[k]),
+                                 "level": int(level[k])}
+        return evaluation, balanced, robust
+
+    # ------------------------------------------------------------------ populations: exploit and explore
+
+    def _population_step(self, evaluation: TensorDictBase, balanced: torch.Tensor,
+                         robust: torch.Tensor | None) -> list:
+        """Adds the update's noise-free returns to each learner's score; at an exploit step, :meth:`_exploit`.
+
+        Returns the update's exploit steps (``(trial, target, source)``); the
+        evaluation, ``balanced`` and ``robust`` of a learner that copied become its
+        source's (in place): the copied network's noise-free trial is the source's.
+        """
+        reward = evaluation.get(("next", "reward")).squeeze(-1)
+        self._score_sum += (reward * evaluation.get("mask")).sum(-1).double()
+        self._score_count += 1
+        every, k = self.config.exploit_every, self.trials_per_update
+        if self.trial // every == (self.trial - k) // every:
+            return []
+        level = balanced.to(torch.int64) + (balanced & robust).to(torch.int64) if robust is not None else \
+            balanced.to(torch.int64)
+        score = 1e3 * level.double() + self._score_sum / self._score_count
+        done = 2 if robust is not None else 1  # a learner at this level is left to itself
+        events = self._exploit(score, level, done)
+        for _, target, source in events:
+            evaluation[target] = evaluation[source]
+            balanced[target] = balanced[source]
+            if robust is not None:
+                robust[target] = robust[source]
+        self._score_sum.zero_()
+        self._score_count = 0
+        return events
+
+    def _exploit(self, score: torch.Tensor, level: torch.Tensor, done: int) -> list:
+        """Each population's worst copy its best: truncation selection.
+
+        In each population of P > 1 learners, the ``max(1, int(exploit_fraction * P))`` learners
+        of the lowest ``score`` (ties: the later learner) that have not reached
+        level ``done`` copy the state of one of as many of the highest score
+        (drawn from the population's generator) if its score is higher
+        (:meth:`copy_learner`). The copy explores on its own noise stream; no
+        setting is perturbed (a perturbation of the noise and of phi did no
+        better: ``docs/results.md``).
+        """
+        events = []
+        for members, gen in zip(self.populations, self.population_generators):
+            if len(members) < 2:
+                continue
+            q = max(1, int(self.config.exploit_fraction * len(members)))
+            order = sorted(members, key=lambda k: (-float(score[k]), k))
+            top, bottom = order[:q], order[-q:]
+            for target in reversed(bottom):  # the worst first
+                source = top[int(torch.randint(len(top), (1,), generator=gen))]
+                if int(level[target]) >= done or not float(score[source]) > float(score[target]):
+                    continue
+                self.copy_learner(source, target)
+                self.exploits.append((self.trial, target, source))
+                events.append(self.exploits[-1])
+        return events
+
+    @torch.no_grad()
+    def copy_learner(self, source: int, target: int) -> None:
+        """Learner ``target`` takes learner ``source``'s state, all but its noise stream.
+
+        What a learner's state holds, and what is copied: its network's
+        parameters and their Adam moments (the optimizer goes on where the
+        source's was); its database, with the bar of the 80% rule (the weights
+        were fit to these trials; trained on its own, worse ones, a copy would
+        be pulled back to them); ``keep_balance``'s kept copy (what an undo
+        returns to); its per-learner settings (``phi``, ``tau_value``, the
+        noise schedule, ``train_trials``) and its exploit score. Not copied:
+        its noise generator, so that the copy explores on its own from here,
+        its seed and name. The lr schedule and trial count are shared.
+        """
+        if source == target:
+            return
+        self.params[target].update_(self.params[source].detach().clone())
+        for p in self.optimizer.state.values():
+            for v in p.values():
+                if torch.is_tensor(v) and v.dim():
+                    v[target].copy_(v[source])
+        self.buffers[target].load_state_dict(copy.deepcopy(self.buffers[source].state_dict()))
+        if self._kept is not None:
+            self._kept[target] = copy.deepcopy(self._kept[source])
+        for f in dataclasses.fields(LearnerSchedules):
+            getattr(self.schedules, f.name)[target] = getattr(self.schedules, f.name)[source]
+        self.loss.phi.view(-1)[target] = self.loss.phi.view(-1)[source]
+        self.loss.tau_value.view(-1)[target] = self.loss.tau_value.view(-1)[source]
+        self.configs[target] = self.configs[source]
+        self._score_sum[target] = self._score_sum[source]
+
 
     def _trained(self) -> list:
         """``(key, parameter)`` of the stacked parameters Adam trains."""
@@ -449,6 +602,12 @@ class BatchedLearners:
             "buffers": [b.state_dict() for b in self.buffers],
             "generators": [g.get_state() for g in self.generators],
             "kept": self._kept,
+            "populations": {"generators": [g.get_state() for g in self.population_generators],
+                            "score_sum": self._score_sum.clone(), "score_count": self._score_count,
+                            "exploits": list(self.exploits),
+                            "schedules": {f.name: getattr(self.schedules, f.name).clone()
+                                          for f in dataclasses.fields(LearnerSchedules)},
+                            "configs": [dataclasses.asdict(c) for c in self.configs]},
             "seeds": self.seeds,
             "config": dataclasses.asdict(self.config),
         }
@@ -466,6 +625,18 @@ class BatchedLearners:
         for g, s in zip(self.generators, state["generators"]):
             g.set_state(s)
         self._kept = state.get("kept")
+        populations = state.get("populations")
+        if populations is not None:
+            for g, s in zip(self.population_generators, populations["generators"]):
+                g.set_state(s)
+            self._score_sum.copy_(populations["score_sum"])
+            self._score_count = populations["score_count"]
+            self.exploits = list(populations["exploits"])
+            self.configs = [LearnerConfig(**c) for c in populations["configs"]]
+            for name, value in populations["schedules"].items():
+                getattr(self.schedules, name).copy_(value)
+            self.loss.phi.view(-1).copy_(self.schedules.phi)
+            self.loss.tau_value.view(-1).copy_(self.schedules.tau_value)
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Writes a checkpoint atomically (a kill during the write leaves the previous one)."""

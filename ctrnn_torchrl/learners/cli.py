@@ -233,6 +233,11 @@ def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
             except (ValueError, TypeError) as err:
                 parser.error(f"--sweep {item}: {err}")
     settings = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] or [{}]
+    size = config.population_size
+    if size > 1 and len(settings) > 1 and len(seeds) % size:
+        parser.error(f"--sweep with population_size={size}: populations are {size} consecutive learners, and "
+                     f"{len(seeds)} seeds per setting would put two settings in one population: give a multiple "
+                     f"of {size} seeds (or --set population_size=1)")
     learner_seeds = [s for _ in settings for s in seeds]
     overrides = [o for o in settings for _ in seeds]
     names = [f"seed{s}" + "".join(f"_{k}{_label(v)}" for k, v in o.items()) for s, o in zip(learner_seeds, overrides)]

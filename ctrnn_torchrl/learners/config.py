@@ -22,7 +22,8 @@ _RULES = {
     "train_trials": ("int", 1), "train_on": ("choice", ("best", "recent")), "keep_balance": ("bool",),
     "trials_per_update": ("int", 1), "capacity": ("int", 1), "failure_penalty_steps": ("int", 0),
     "full_observation": ("bool",), "angle_mapping": ("choice", ("linear", "wrapped")), "max_steps": ("int", 1),
-    "integrator": ("choice", ("rk4", "euler")),
+    "integrator": ("choice", ("rk4", "euler")), "keep_robust": ("bool",), "population_size": ("int", 1),
+    "exploit_every": ("int", 1), "exploit_fraction": ("float", 0, False, 0.5), "td_lambda": ("float", 0, True, 1),
 }
 
 
@@ -115,6 +116,11 @@ class LearnerConfig:
         tau_feedback (float or None): the V and U units' own tau (with a one-value ``tau``). Default None.
         trials_per_update (int): K trials with one network, offered in turn, then one training. Default 1.
         keep_balance (bool): undo an update after which the network, noise-free, no longer balances. Default False.
+        keep_robust (bool): noise-free trials of 20 s, and keep_balance also undoes the loss of a 20 s balance. Default False.
+        population_size (int): consecutive learners of a batch that form one population (1: independent). Default 1.
+        exploit_every (int): trials between a population's exploit steps (its worst copy its best). Default 400.
+        exploit_fraction (float): the share of a population that copies, and that is copied, at each step. Default 0.4.
+        td_lambda (float): the TD(lambda) advantage for r_hat in Eq. 12's target and Eq. 13's gate (0: TD(0)). Default 0.
 
     The config is frozen and checks every field (type and range) when it is
     made: ``config.replace(phi=20.0)`` (or :func:`dataclasses.replace`) makes
@@ -162,7 +168,11 @@ class LearnerConfig:
     angle_mapping: str = "linear"
     max_steps: int = 120
     integrator: str = "rk4"
-
+    keep_robust: bool = False
+    population_size: int = 1
+    exploit_every: int = 400
+    exploit_fraction: float = 0.4
+    td_lambda: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -174,6 +184,8 @@ class LearnerConfig:
             raise ValueError(
                 f"tau_feedback goes with a one-value tau, got tau_feedback={self.tau_feedback}, tau={list(self.tau)}."
             )
+        if self.keep_robust and not self.keep_balance:
+            raise ValueError("keep_robust judges what keep_balance keeps: set keep_balance=True too.")
         if self.lr_end is not None and not self.lr_end <= self.lr:
             raise ValueError(f"lr_end must lie in (0, lr={self.lr}], got {self.lr_end}.")
         if isinstance(self.tau, tuple) and self.learn_tau and min(self.tau) <= 1.0:
@@ -216,7 +228,9 @@ _PRESETS: dict[str, LearnerConfig] = {
     # OU noise of correlation time 3 steps;
     # the value and action units without leak (tau 1; the paper has 5 for every
     # output and context unit), noise decaying to 0.02 and the learning rate to
-    # 1e-3 over 12,800 and 16,000 trials.
+    # 1e-3 over 12,800 and 16,000 trials; since issue 26, the TD(0.8) advantage
+    # in Eq. 12's target and Eq. 13's gate (td_lambda) and the kept network
+    # judged by the 20 s test too (keep_robust).
     "default": LearnerConfig(
         trials_per_update=8,
         epochs=200,
@@ -228,8 +242,13 @@ _PRESETS: dict[str, LearnerConfig] = {
         sigma_decay_trials=12_800,
         lr_end=1e-3,
         lr_decay_trials=16_000,
+        td_lambda=0.8,
+        keep_robust=True,
     ),
 }
+# The default preset with its learners in populations of five (docs/readings.md, "Populations"):
+# every 400 trials the two worst of each five copy the state of one of the two best.
+_PRESETS["population"] = _PRESETS["default"].replace(population_size=5)
 
 #: The named presets (read-only: ``PRESETS["default"].replace(...)`` makes a changed copy).
 PRESETS = MappingProxyType(_PRESETS)

@@ -339,9 +339,13 @@ class SwingUpRun:
         evaluation, eval_s = result["evaluation"], result["eval_s"]
         wall = self.wall
         balanced = []
+        robust = result.get("robust")
+        for _, target, source in result.get("exploits", ()):
+            self.records[target].record_exploit(learners.trial, self.names[source])
         for k, rec in enumerate(self.records):
             rec.record(trial, result, k, wall, collect_s=result["collect_s"], train_s=result["train_s"])
-            balanced.append(rec.record_eval(learners.trial, evaluation[k], learners.params[k], wall, eval_s))
+            balanced.append(rec.record_eval(learners.trial, evaluation[k], learners.params[k], wall, eval_s,
+                                            robust=None if robust is None else bool(robust[k])))
         for lg, rec in zip(self.loggers, self.records):
             for key, value in rec.scalars().items():
                 lg.log_scalar(key, value, step=learners.trial)

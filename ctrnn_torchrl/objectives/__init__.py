@@ -1,5 +1,5 @@
 """The learning signals of Sec. 2.1 and 2.3: the continuous TD error and the actor-critic loss."""
 from .actor_critic import CTRNNActorCriticLoss
-from .td import ContinuousTDEstimator, continuous_td_error
+from .td import ContinuousTDEstimator, continuous_td_error, lambda_advantage
 
-__all__ = ["ContinuousTDEstimator", "CTRNNActorCriticLoss", "continuous_td_error"]
+__all__ = ["ContinuousTDEstimator", "CTRNNActorCriticLoss", "continuous_td_error", "lambda_advantage"]

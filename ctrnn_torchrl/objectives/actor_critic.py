@@ -13,7 +13,7 @@ from torchrl.objectives import LossModule
 
 from ..modules.cell import CTRNNCell
 from ..modules.fused import stable_sigmoid
-from .td import continuous_td_error
+from .td import continuous_td_error, lambda_advantage
 
 __all__ = ["CTRNNActorCriticLoss"]
 
@@ -63,6 +63,10 @@ class CTRNNActorCriticLoss(LossModule):
         recompute_targets: if ``True`` (default), ``r_hat`` is computed from the
             current network's values; if ``False``, from the values stored at
             collection time (key ``value``). The paper does not say which.
+        td_lambda: with ``td_lambda`` > 0, the TD(lambda) advantage
+            (:func:`~ctrnn_torchrl.objectives.lambda_advantage`) stands for
+            ``r_hat`` in the value target and in the gate (default 0: Eq. 5's
+            ``r_hat``, TD(0)).
         prediction_index, value_index, action_index: output units; the
             prediction spans as many units as the observation has entries from
             ``prediction_index`` (``None`` disables the prediction loss).
@@ -127,6 +131,7 @@ class CTRNNActorCriticLoss(LossModule):
         value_coeff: float = 1.0,
         action_coeff: float = 1.0,
         recompute_targets: bool = True,
+        td_lambda: float = 0.0,
         prediction_index: int | None = 0,
         value_index: int = 1,
         action_index: int = 2,
@@ -154,6 +159,9 @@ class CTRNNActorCriticLoss(LossModule):
         self.action_low, self.action_high = float(action_low), float(action_high)
         self.prediction_coeff, self.value_coeff, self.action_coeff = prediction_coeff, value_coeff, action_coeff
         self.recompute_targets = recompute_targets
+        if not 0.0 <= td_lambda <= 1.0:
+            raise ValueError(f"td_lambda must lie in [0, 1], got {td_lambda}.")
+        self.td_lambda = float(td_lambda)
         self.fused = fused
         self.prediction_index, self.value_index, self.action_index = prediction_index, value_index, action_index
 
@@ -199,6 +207,8 @@ class CTRNNActorCriticLoss(LossModule):
 
         stored = value.detach() if self.recompute_targets else self._get(tensordict, keys.value).squeeze(-1)
         td_error = continuous_td_error(stored, reward, mask, tau_value=self.tau_value, dt=self.dt)  # Eq. 5
+        if self.td_lambda:  # TD(lambda): the advantage stands for r_hat
+            td_error = lambda_advantage(td_error, mask, tau_value=self.tau_value, lmbda=self.td_lambda, dt=self.dt)
         value_target = stored + td_error  # Eq. 12
         u_real = (action - self.action_low) / (self.action_high - self.action_low)
         gate = stable_sigmoid(self.phi * td_error)  # Eq. 13 (no gradient: the TD error is a target)

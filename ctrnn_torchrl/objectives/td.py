@@ -6,7 +6,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["continuous_td_error", "ContinuousTDEstimator"]
+__all__ = ["continuous_td_error", "lambda_advantage", "ContinuousTDEstimator"]
 
 
 def continuous_td_error(
@@ -48,6 +48,52 @@ def continuous_td_error(
     value = value * mask
     next_value = torch.nn.functional.pad(value[..., 1:], (0, 1))
     return ((1.0 - k) * next_value + k * reward * mask - value) * mask
+
+
+def lambda_advantage(
+    td_error: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    tau_value: float | torch.Tensor = 10.0,
+    lmbda: float = 0.0,
+    dt: float = 1.0,
+) -> torch.Tensor:
+    """The TD(lambda) advantage of whole trials from their TD errors (Eq. 5), time on the last dim.
+
+    ``A[t] = r_hat[t] + (1 - dt/tau) * lmbda * A[t+1]``, with ``A = 0`` past the
+    trial's last valid step: the lambda-return of Eq. 2's discounted reward
+    (discount ``1 - dt/tau``, rewards scaled by ``dt/tau``) less ``V[t]``, so
+    that ``V[t] + A[t]`` is the TD(lambda) target of ``V[t]``. ``lmbda = 0``
+    gives ``r_hat`` back (TD(0), Eqs. 5 and 12 as the paper has them);
+    ``lmbda = 1`` the discounted reward still to come in the trial less ``V[t]``.
+
+    Args:
+        td_error: ``[..., T]`` TD errors (:func:`continuous_td_error`), zero on padding.
+        mask: ``[..., T]`` booleans, true on the steps of the trial.
+        tau_value: as in :func:`continuous_td_error`; a tensor broadcastable to ``td_error``.
+        lmbda: lambda, in ``[0, 1]``.
+        dt: the time step.
+
+    Examples:
+        >>> import torch
+        >>> r_hat = torch.tensor([0.1, 0.2, 0.4, 9.0])
+        >>> lambda_advantage(r_hat, torch.tensor([True, True, True, False]), tau_value=2.0, lmbda=0.5)
+        tensor([0.1750, 0.3000, 0.4000, 0.0000])
+    """
+    if not 0.0 <= lmbda <= 1.0:
+        raise ValueError(f"lmbda must lie in [0, 1], got {lmbda}.")
+    maskf = mask.to(td_error.dtype)
+    td_error = td_error * maskf
+    if lmbda == 0.0:
+        return td_error
+    decay = (1.0 - dt / torch.as_tensor(tau_value, dtype=td_error.dtype, device=td_error.device)) * lmbda
+    decay = decay.expand(td_error.shape)
+    steps = [None] * td_error.shape[-1]
+    after = torch.zeros_like(td_error[..., 0])
+    for t in reversed(range(td_error.shape[-1])):
+        after = (td_error[..., t] + decay[..., t] * after) * maskf[..., t]
+        steps[t] = after
+    return torch.stack(steps, -1)
 
 
 class ContinuousTDEstimator(TensorDictModuleBase):
