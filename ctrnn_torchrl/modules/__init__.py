@@ -1,8 +1,13 @@
-"""The CTRNN of Sec. 2.2 as a torch module and as a TensorDict module."""
+"""The CTRNN of Sec. 2.2 as a torch module and as a TensorDict module; the cores and heads of other agents."""
+from .agents import QHead, tanh_actor
 from .cell import CTRNNCell
+from .cores import make_core
 from .ctrnn import CTRNNModule
 from .exploration import TrialOUNoise
 from .head import ActorCriticHead
 from .policy import load_policy, save_agent_policy, save_policy
 
-__all__ = ["ActorCriticHead", "CTRNNCell", "CTRNNModule", "TrialOUNoise", "load_policy", "save_agent_policy", "save_policy"]
+__all__ = [
+    "ActorCriticHead", "CTRNNCell", "CTRNNModule", "QHead", "TrialOUNoise", "load_policy", "make_core", "save_agent_policy",
+    "save_policy", "tanh_actor",
+]
