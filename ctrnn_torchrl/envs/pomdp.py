@@ -19,7 +19,10 @@ from torchrl.envs import RewardSum, Transform, TransformedEnv
 from .gym import gym_spec, make_gym_env
 from .pendulum import make_swingup_env
 
-__all__ = ["SWINGUP", "DiscountedReturnScaling", "episode_steps", "gSDEResample", "make_task_env"]
+__all__ = ["DEFAULT_HIDE", "SWINGUP", "DiscountedReturnScaling", "episode_steps", "gSDEResample", "make_task_env"]
+
+#: The entries hidden when a recipe is given no --hide: the velocities (rl-zoo's MaskVelocityWrapper).
+DEFAULT_HIDE = {"Pendulum-v1": [2], "CartPole-v1": [1, 3], "MountainCarContinuous-v0": [1]}
 
 #: The task name of the paper's swing-up from the angle alone (120-step trials from rest).
 SWINGUP = "swingup"

@@ -9,6 +9,7 @@ carries it in an env.
 """
 from __future__ import annotations
 
+import ast
 import math
 from typing import Sequence
 
@@ -18,7 +19,7 @@ from torchrl.modules import GRUModule, LSTMModule
 
 from .ctrnn import CTRNNModule
 
-__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "core_parameters", "init_ctrnn", "make_core"]
+__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "core_parameters", "init_ctrnn", "make_core", "parse_ctrnn_settings"]
 
 #: The recurrent kinds :func:`make_core` builds.
 CORES = ("ctrnn", "gru", "lstm")
@@ -115,3 +116,45 @@ def core_parameters(cores: Sequence[torch.nn.Module]) -> int:
     """The parameters of the recurrent cores alone (each core counted once)."""
     seen = {id(p): p for core in cores for p in core.parameters()}
     return sum(p.numel() for p in seen.values())
+
+
+def parse_ctrnn_settings(items: Sequence[str], hidden: int) -> dict:
+    """``["tau=5", "learn_tau=True", "tau=[1,2,...]"]`` (a recipe's ``--set``) -> ``CTRNN_DEFAULTS`` changed (ValueError on bad input).
+
+    Example:
+        >>> parse_ctrnn_settings(["tau=5", "learn_tau=True"], 64) == {**CTRNN_DEFAULTS, "tau": 5.0, "learn_tau": True}
+        True
+    """
+    out = dict(CTRNN_DEFAULTS)
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in CTRNN_DEFAULTS:
+            raise ValueError(f"expected NAME=VALUE with NAME one of {', '.join(CTRNN_DEFAULTS)}, got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            raise ValueError(f"{name}: not a Python literal: {text!r}") from None
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if name == "learn_tau":
+            if not isinstance(value, bool):
+                raise ValueError(f"learn_tau: expected True or False, got {text!r}")
+        elif name == "tau":
+            values = list(value) if isinstance(value, (list, tuple)) else [value]
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 1
+                       for v in values):
+                raise ValueError(f"tau: expected numbers >= 1 (control steps), got {text!r}")
+            if len(values) not in (1, hidden):
+                raise ValueError(f"tau: expected one value or one per unit (--hidden {hidden}), got {len(values)}")
+            value = float(values[0]) if len(values) == 1 else [float(v) for v in values]
+        elif name == "psi":
+            if not number or not value > 0:
+                raise ValueError(f"psi: expected a number > 0, got {text!r}")
+            value = float(value)
+        elif not number or not value >= 0:  # init_gain
+            raise ValueError(f"init_gain: expected a number >= 0, got {text!r}")
+        else:
+            value = float(value)
+        out[name] = value
+    if out["learn_tau"] and min(out["tau"] if isinstance(out["tau"], list) else [out["tau"]]) <= 1:
+        raise ValueError("learn_tau=True needs every starting tau > 1 (the CTRNN's dt)")
+    return out

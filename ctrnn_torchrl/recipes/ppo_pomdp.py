@@ -30,7 +30,6 @@ Per core and seed it writes ``OUT/<core>/seed<N>/metrics.json`` and a CSV log;
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import math
 import sys
@@ -53,9 +52,9 @@ from torchrl.record.loggers import CSVLogger
 from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..envs import check_hide, gym_spec
-from ..envs.pomdp import SWINGUP, DiscountedReturnScaling, gSDEResample, make_task_env
+from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, DiscountedReturnScaling, gSDEResample, make_task_env
 from ..learners.cli import parse_ints
-from ..modules.cores import CORES, CTRNN_DEFAULTS, core_parameters, make_core
+from ..modules.cores import CORES, core_parameters, make_core, parse_ctrnn_settings
 
 __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 
@@ -88,48 +87,9 @@ GENERIC_DEFAULTS = dict(
     num_envs=8, steps=128, batch_size=256, seq_len=128, epochs=10, gamma=0.99, lmbda=0.95, lr=3e-4,
     lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
     gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64)
-#: The hidden entries when --hide is not given (rl-zoo's MaskVelocityWrapper).
-DEFAULT_HIDE = {"Pendulum-v1": [2], "CartPole-v1": [1, 3], "MountainCarContinuous-v0": [1]}
 
 
 # ----------------------------------------------------------------------------- command line
-
-
-def parse_set(items: list[str], hidden: int) -> dict:
-    """``["tau=5", "learn_tau=True", "tau=[1,2,...]"]`` -> the CTRNN's settings (ValueError on bad input)."""
-    out = dict(CTRNN_DEFAULTS)
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or name not in CTRNN_DEFAULTS:
-            raise ValueError(f"expected NAME=VALUE with NAME one of {', '.join(CTRNN_DEFAULTS)}, got {item!r}")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            raise ValueError(f"{name}: not a Python literal: {text!r}") from None
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if name == "learn_tau":
-            if not isinstance(value, bool):
-                raise ValueError(f"learn_tau: expected True or False, got {text!r}")
-        elif name == "tau":
-            values = list(value) if isinstance(value, (list, tuple)) else [value]
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 1
-                       for v in values):
-                raise ValueError(f"tau: expected numbers >= 1 (control steps), got {text!r}")
-            if len(values) not in (1, hidden):
-                raise ValueError(f"tau: expected one value or one per unit (--hidden {hidden}), got {len(values)}")
-            value = float(values[0]) if len(values) == 1 else [float(v) for v in values]
-        elif name == "psi":
-            if not number or not value > 0:
-                raise ValueError(f"psi: expected a number > 0, got {text!r}")
-            value = float(value)
-        elif not number or not value >= 0:  # init_gain
-            raise ValueError(f"init_gain: expected a number >= 0, got {text!r}")
-        else:
-            value = float(value)
-        out[name] = value
-    if out["learn_tau"] and min(out["tau"] if isinstance(out["tau"], list) else [out["tau"]]) <= 1:
-        raise ValueError("learn_tau=True needs every starting tau > 1 (the CTRNN's dt)")
-    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,7 +173,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.frames < args.num_envs * args.steps:
         parser.error(f"--frames {args.frames} is below one batch (--num-envs x --steps = {args.num_envs * args.steps})")
     try:
-        args.ctrnn = parse_set(args.set, args.hidden)
+        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
     except ValueError as err:
         parser.error(f"--set: {err}")
     return args

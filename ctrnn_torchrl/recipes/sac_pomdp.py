@@ -49,13 +49,12 @@ from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
 from ..envs import check_hide, gym_spec, make_swingup_env
-from ..envs.pomdp import SWINGUP, make_task_env
+from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.agents import QHead, tanh_actor
-from ..modules.cores import KINDS, core_parameters, make_core
+from ..modules.cores import KINDS, core_parameters, make_core, parse_ctrnn_settings
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
-from .ppo_pomdp import DEFAULT_HIDE, parse_set
 
 __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 
@@ -145,7 +144,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.buffer < args.slices * args.slice_len:
         parser.error(f"--buffer {args.buffer} must hold one batch of --slices x --slice-len steps")
     try:
-        args.ctrnn = parse_set(args.set, args.hidden)
+        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
     except ValueError as err:
         parser.error(f"--set: {err}")
     return args
