@@ -30,6 +30,7 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
     assert m["evals"][-1]["return_std"] == pytest.approx(0.0, abs=1e-4)  # from rest, noise-free: one trial
     assert [c["frames"] for c in m["balance_checks"]] == [120, 240, 360]
     assert m["first_balance_trial"] is None or m["first_balance_trial"] in (1, 2, 3)
+    assert (m["first_balance_wall_s"] is None) == (m["first_balance_trial"] is None)
     assert isinstance(m["robust_balance"], bool) and m["steps_per_s"] > 0
     assert m["core_parameters"] > 0 and m["full_observation"] == (core == "mlp")
     assert list((tmp_path / core / "seed0" / "logs").rglob("loss_qvalue.csv"))

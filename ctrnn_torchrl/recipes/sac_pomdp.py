@@ -247,7 +247,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     collector = Collector(env, actor, frames_per_batch=args.frames_per_batch,
                           total_frames=batches * args.frames_per_batch, init_random_frames=args.init_random_frames)
     logger = CSVLogger(exp_name="sac", log_dir=str(out / "logs"))
-    evals, balances, first_balance, frames, updates, debt = [], [], None, 0, 0, 0.0
+    evals, balances, first_balance, first_balance_wall, frames, updates, debt = [], [], None, None, 0, 0, 0.0
     clock = {"collect": 0.0, "train": 0.0, "eval": 0.0}
     next_eval = args.eval_every
 
@@ -282,9 +282,9 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
             trial = evaluate(1)
             balances.append({"frames": frames, "return": trial["returns"][0], "balanced": bool(trial["balanced"][0])})
             if trial["balanced"][0] and first_balance is None:
-                first_balance = frames
-                print(f"{kind} seed {seed}: first balance at trial {frames // 120} ({frames} steps)",
-                      file=sys.stderr, flush=True)
+                first_balance, first_balance_wall = frames, time.perf_counter() - t_start
+                print(f"{kind} seed {seed}: first balance at trial {frames // 120} ({frames} steps, "
+                      f"{first_balance_wall:.0f} s)", file=sys.stderr, flush=True)
         if frames >= next_eval or frames >= batches * args.frames_per_batch:
             evals.append(summarize_returns(frames, evaluate(args.eval_episodes)["returns"]))
             logger.log_scalar("eval_return", evals[-1]["return_mean"], step=frames)
@@ -312,6 +312,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         metrics["first_balance_steps"] = first_balance
         metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
+        metrics["first_balance_wall_s"] = first_balance_wall
         metrics["robust_balance"] = robust_test(actor, full)
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
