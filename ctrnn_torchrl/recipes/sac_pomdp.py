@@ -58,16 +58,18 @@ from ..objectives.recurrent_sac import RecurrentSACLoss
 
 __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 
-#: Settings per task. frames_per_batch: steps collected between rounds of updates (the swing-up: one
-#: 6 s trial); utd: updates per collected step; slices x slice_len: the steps of one update's batch.
+#: Settings per task: sb3's SAC defaults (lr 3e-4, two hidden layers of 256 in each head, one update
+#: per collected step, 256 transitions a batch: here 8 slices x 32 steps, the first 8 a burn-in; tau
+#: 0.005, gamma 0.99), the recurrent cores of 64 units. frames_per_batch: steps collected between rounds
+#: of updates (the swing-up: one 6 s trial); utd: updates per collected step.
 TASK_DEFAULTS = {
-    SWINGUP: dict(frames_per_batch=120, init_random_frames=2400, slices=16, slice_len=32, burn_in=8, utd=0.25,
-                  lr=1e-3, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=128, eval_every=4800),
-    "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=16, slice_len=32, burn_in=8, utd=0.25,
-                        lr=1e-3, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=128, eval_every=5000),
+    SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
+                  lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800),
+    "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
 }
-GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=16, slice_len=32, burn_in=8, utd=0.25,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=128, eval_every=10_000)
+GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=8, slice_len=32, burn_in=8, utd=1.0,
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000)
 
 
 # ----------------------------------------------------------------------------- command line
