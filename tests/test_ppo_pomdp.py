@@ -146,6 +146,18 @@ def test_gsde_noise_is_redrawn_every_k_steps_and_the_loss_scores_the_stored_acti
     torch.testing.assert_close(dist.log_prob(trial["action"]), trial["action_log_prob"], rtol=0, atol=1e-5)
 
 
+def test_the_task_tables_ctrnn_tau_and_set_over_it():
+    # CartPole's CTRNN default is the per-unit spread its seeds 0-4 were measured with (docs/ppo_pomdp.md)
+    import numpy as np
+
+    measured = [float(f"{v:.3f}") for v in np.geomspace(1.5, 10, 64)]  # the list the runs were given by --set
+    assert measured[0] == 1.5 and measured[-1] == 10.0 and len(set(measured)) == 64
+    assert ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["tau"] == measured
+    assert len(ppo.parse_args(["--env-id", "CartPole-v1", "--hidden", "16"]).ctrnn["tau"]) == 16
+    assert ppo.parse_args(["--env-id", "CartPole-v1", "--set", "tau=3"]).ctrnn["tau"] == 3.0
+    assert ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn["tau"] == 2.0
+
+
 def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
     out = tmp_path / "run"
     cases = [

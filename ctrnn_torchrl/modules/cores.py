@@ -19,7 +19,7 @@ from torchrl.modules import GRUModule, LSTMModule
 
 from .ctrnn import CTRNNModule
 
-__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "core_parameters", "init_ctrnn", "make_core", "parse_ctrnn_settings"]
+__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "core_parameters", "init_ctrnn", "make_core", "parse_ctrnn_settings", "tau_spread"]
 
 #: The recurrent kinds :func:`make_core` builds.
 CORES = ("ctrnn", "gru", "lstm")
@@ -118,14 +118,28 @@ def core_parameters(cores: Sequence[torch.nn.Module]) -> int:
     return sum(p.numel() for p in seen.values())
 
 
-def parse_ctrnn_settings(items: Sequence[str], hidden: int) -> dict:
+def tau_spread(hidden: int, low: float, high: float) -> list[float]:
+    """One τ per unit, log-evenly from ``low`` to ``high`` control steps (to 3 decimals).
+
+    Example:
+        >>> tau_spread(4, 1.5, 12.0)
+        [1.5, 3.0, 6.0, 12.0]
+    """
+    if hidden == 1:
+        return [float(low)]
+    return [float(f"{low * (high / low) ** (i / (hidden - 1)):.3f}") for i in range(hidden)]
+
+
+def parse_ctrnn_settings(items: Sequence[str], hidden: int, base: dict | None = None) -> dict:
     """``["tau=5", "learn_tau=True", "tau=[1,2,...]"]`` (a recipe's ``--set``) -> ``CTRNN_DEFAULTS`` changed (ValueError on bad input).
+
+    ``base`` (a task's own settings) changes the defaults before ``items`` do.
 
     Example:
         >>> parse_ctrnn_settings(["tau=5", "learn_tau=True"], 64) == {**CTRNN_DEFAULTS, "tau": 5.0, "learn_tau": True}
         True
     """
-    out = dict(CTRNN_DEFAULTS)
+    out = {**CTRNN_DEFAULTS, **(base or {})}
     for item in items:
         name, sep, text = item.partition("=")
         if not sep or name not in CTRNN_DEFAULTS:

@@ -54,7 +54,7 @@ from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_retu
 from ..envs import check_hide, gym_spec
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, DiscountedReturnScaling, gSDEResample, make_task_env
 from ..learners.cli import parse_ints
-from ..modules.cores import CORES, core_parameters, make_core, parse_ctrnn_settings
+from ..modules.cores import CORES, core_parameters, make_core, parse_ctrnn_settings, tau_spread
 
 __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 
@@ -69,10 +69,11 @@ TASK_DEFAULTS = {
         num_envs=4, steps=1024, batch_size=128, seq_len=128, epochs=10, gamma=0.9, lmbda=0.95, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64),
-    "CartPole-v1": dict(  # CartPoleNoVel-v1
+    "CartPole-v1": dict(  # CartPoleNoVel-v1; ctrnn_tau: the CTRNN's tau spread log-evenly over 1.5-10 steps, one
+        # per unit (not rl-zoo's: the CTRNN's own), which did better than one tau of 2 on tuning seeds 5-7
         num_envs=8, steps=32, batch_size=256, seq_len=32, epochs=20, gamma=0.98, lmbda=0.8, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="linear", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-        gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64),
+        gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, ctrnn_tau=(1.5, 10.0)),
     "MountainCarContinuous-v0": dict(  # MountainCarContinuousNoVel-v0
         num_envs=8, steps=1024, batch_size=256, seq_len=256, epochs=10, gamma=0.9999, lmbda=0.9, lr=7.77e-5,
         lr_schedule="constant", clip=0.1, clip_schedule="constant", ent_coef=0.00429, vf_coef=0.19, max_grad_norm=5.0,
@@ -152,8 +153,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             args.hide = check_hide(args.task, DEFAULT_HIDE.get(args.task, []) if args.hide is None else args.hide)
         except ValueError as err:
             parser.error(f"--{'hide' if str(err).startswith('hide') else 'env-id'}: {err}")
-    for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
-        if getattr(args, name) is None:
+    defaults = TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS)
+    for name, value in defaults.items():
+        if name != "ctrnn_tau" and getattr(args, name) is None:
             setattr(args, name, value)
     for name in ("frames", "hidden", "head", "num_envs", "steps", "batch_size", "seq_len", "epochs", "evals", "eval_episodes"):
         if getattr(args, name) < 1:
@@ -173,7 +175,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.frames < args.num_envs * args.steps:
         parser.error(f"--frames {args.frames} is below one batch (--num-envs x --steps = {args.num_envs * args.steps})")
     try:
-        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
+        base = {"tau": tau_spread(args.hidden, *defaults["ctrnn_tau"])} if "ctrnn_tau" in defaults else None
+        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden, base)
     except ValueError as err:
         parser.error(f"--set: {err}")
     return args
