@@ -190,10 +190,8 @@ class LearnerRecord:
         n = int(mask.sum())
         vmax, step = value_max(trial.get("state_value").squeeze(-1), mask)
         theta_dot = trial.get(("next", "truth", "theta_dot")).squeeze(-1)[:n]
-        context = trial.get("ctrnn_context")[:n]
-        corr = pearson(context, theta_dot).tolist() if context.shape[-1] else []
         theta = trial.get(("next", "truth", "theta"))[:n]
-        r2 = {"theta": linear_r2(theta, theta_dot), "theta_context": linear_r2(torch.cat([theta, context], -1), theta_dot)}
+        corr, r2 = _context_numbers(trial)
         final = _context_numbers(self.snapshots["last eval"]) if "last eval" in self.snapshots else None
         return {
             "name": self.name,
@@ -224,12 +222,12 @@ class LearnerRecord:
             "value_max": vmax,
             "value_max_theta_deg": float(torch.rad2deg(theta[step]).squeeze()),  # step < n: value_max skips the padding
             "value_max_theta_dot_deg": float(torch.rad2deg(theta_dot[step])),
-            "context_speed_corr": [_finite(c) for c in corr],
+            "context_speed_corr": corr,
             # Linear least squares of the true speed on theta alone and on theta with the context units.
-            "speed_r2": {k: _finite(v) for k, v in r2.items()},
+            "speed_r2": r2,
             # the same two numbers on the last update's noise-free trial (the network at the end)
             "final_context_speed_corr": None if final is None else final[0],
-            "final_speed_r2": None if final is None else final[1],
+            "final_speed_r2": None if final is None else final[1]["theta_context"],
             "analysed_trial": label,
             "wall_s": self.wall_s,
             "collect_s": self.collect_s,
@@ -239,14 +237,16 @@ class LearnerRecord:
         }
 
 
-def _context_numbers(trial: TensorDictBase) -> tuple[list, float | None]:
-    """``(context_speed_corr, speed_r2 on theta + context)`` of one noise-free trial ``[T]``."""
+def _context_numbers(trial: TensorDictBase) -> tuple[list, dict]:
+    """``(context_speed_corr, speed_r2)`` of one noise-free trial ``[T]``: each context unit's r with the true
+    speed, and the linear R² of the speed on theta alone (``"theta"``) and on theta with the context units."""
     n = int(trial.get("mask").sum())
     theta_dot = trial.get(("next", "truth", "theta_dot")).squeeze(-1)[:n]
     context = trial.get("ctrnn_context")[:n]
     theta = trial.get(("next", "truth", "theta"))[:n]
     corr = pearson(context, theta_dot).tolist() if context.shape[-1] else []
-    return [_finite(c) for c in corr], _finite(linear_r2(torch.cat([theta, context], -1), theta_dot))
+    r2 = {"theta": linear_r2(theta, theta_dot), "theta_context": linear_r2(torch.cat([theta, context], -1), theta_dot)}
+    return [_finite(c) for c in corr], {k: _finite(v) for k, v in r2.items()}
 
 
 def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike, *, figures_too: bool = True) -> dict:

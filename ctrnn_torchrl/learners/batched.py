@@ -444,10 +444,9 @@ class BatchedLearners:
         if self._kept is None:
             self._kept = [None] * self.n
         evaluation, balanced = evaluation.clone(), balanced.clone()
-        level = balanced.to(torch.int64)
+        level = _levels(balanced, robust)
         if robust is not None:
             robust = robust.clone()
-            level = level + (balanced & robust).to(torch.int64)
         reward = evaluation.get(("next", "reward")).squeeze(-1)
         score = (reward * evaluation.get("mask")).sum(-1) + 1e3 * level.to(reward.dtype)
         for k, kept in enumerate(self._kept):
@@ -464,7 +463,7 @@ class BatchedLearners:
                                  "level": int(level[k])}
         return evaluation, balanced, robust
 
-    # ------------------------------------------------------------------ populations: exploit and explore
+    # ------------------------------------------------------------------ populations: exploit
 
     def _population_step(self, evaluation: TensorDictBase, balanced: torch.Tensor,
                          robust: torch.Tensor | None) -> list:
@@ -480,8 +479,7 @@ class BatchedLearners:
         every, k = self.config.exploit_every, self.trials_per_update
         if self.trial // every == (self.trial - k) // every:
             return []
-        level = balanced.to(torch.int64) + (balanced & robust).to(torch.int64) if robust is not None else \
-            balanced.to(torch.int64)
+        level = _levels(balanced, robust)
         score = 1e3 * level.double() + self._score_sum / self._score_count
         done = 2 if robust is not None else 1  # a learner at this level is left to itself
         events = self._exploit(score, level, done)
@@ -657,3 +655,9 @@ def _learner_configs(seeds: Sequence[int], config: LearnerConfig, overrides: Seq
         if bad:
             raise ValueError(f"only {PER_LEARNER} may differ per learner, got {sorted(bad)}.")
     return [config.replace(**o) for o in overrides]
+
+
+def _levels(balanced: torch.Tensor, robust: torch.Tensor | None) -> torch.Tensor:
+    """Each learner's level in its noise-free test: 2 robust (and balanced), 1 balanced, 0 neither."""
+    level = balanced.to(torch.int64)
+    return level if robust is None else level + (balanced & robust).to(torch.int64)

@@ -85,7 +85,7 @@ def native_train_epochs(
         epochs=epochs, predicted=next_obs.shape[-1], prediction_unit=-1 if loss.prediction_index is None else
         loss.prediction_index, value_unit=loss.value_index, action_unit=loss.action_index,
         prediction_coeff=loss.prediction_coeff, value_coeff=loss.value_coeff, action_coeff=loss.action_coeff,
-        dt=loss.dt, td_lambda=getattr(loss, "td_lambda", 0.0), moment1=_native.net([state[p]["exp_avg"] for p in params]),
+        dt=loss.dt, td_lambda=loss.td_lambda, moment1=_native.net([state[p]["exp_avg"] for p in params]),
         moment2=_native.net([state[p]["exp_avg_sq"] for p in params]), lr=group["lr"], beta1=group["betas"][0],
         beta2=group["betas"][1], eps=group["eps"], step0=float(state[params[0]]["step"]),
         **{name: _native.ptr(value) for name, value in arrays.items()},
