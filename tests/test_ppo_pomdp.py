@@ -201,3 +201,31 @@ def test_module_env_id(tmp_path, monkeypatch):
     env, _ = ppo.make_env(args, 0)
     assert env.observation_spec["observation"].shape == (2, 2)
     assert env.rollout(60, break_when_any_done=False)["next", "step_count"].max() <= 50
+
+
+@pytest.mark.parametrize("core", ["ctrnn", "lstm"])
+def test_collected_steps_carry_the_critics_state(core):
+    """Every collected step holds the critic core's state as the critic reached it (as sb3-contrib keeps it):
+    a chunk cut anywhere in an episode starts the critic from there, not from zero."""
+    from torchrl.collectors import Collector
+
+    args, env, _, agent = _agent(core)
+    for primer in agent["primers"]():
+        env.append_transform(primer)
+    critic_core = agent["cores"][1]
+    batch = next(iter(Collector(env, agent["collect"], frames_per_batch=2 * 40, total_frames=2 * 40)))
+    batch = batch.reshape(env.batch_size[0], -1)
+    keys = [k for k in critic_core.in_keys if k not in ("observation", "is_init")]
+    is_init = batch["is_init"].squeeze(-1)
+    assert (~is_init).any()
+    for key in keys:
+        state = batch[key].flatten(2).abs().amax(-1)
+        assert (state[~is_init] > 0).all()
+        # what enters step t + 1 is what the critic left at step t
+        torch.testing.assert_close(batch[key][:, 1:], batch["next", key][:, :-1])
+    # and the critic's features step by step are those of one recurrent-mode pass over the whole sequence
+    from torchrl.modules import set_recurrent_mode
+    with torch.no_grad(), set_recurrent_mode(True):
+        run = critic_core(batch.select(*critic_core.in_keys).clone())
+    out_key = critic_core.out_keys[0]
+    torch.testing.assert_close(run[out_key], batch[out_key], atol=1e-5, rtol=1e-4)

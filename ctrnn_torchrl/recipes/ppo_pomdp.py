@@ -6,7 +6,8 @@ benchmark with), written with TorchRL's pieces::
 
     env: the task (``make_task_env``, entries hidden) -> VecNormV2 on the observation
          -> DiscountedReturnScaling of the reward -> the cores' primers (+ the gSDE noise)
-    Collector (num_envs x steps) -> GAE on the whole collected sequences (recurrent mode)
+    Collector (num_envs x steps; the actor and the critic's core run, so every step stores both
+    cores' states) -> GAE on the whole collected sequences (recurrent mode)
     -> epochs x minibatches of batch_size steps (chunks of seq_len, each from the state
        stored at its first step; "is_init" restarts it) of ClipPPOLoss -> Adam
 
@@ -203,7 +204,7 @@ def mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
 
 
 def make_agent(kind: str, args, env) -> dict:
-    """The actor (``"policy"``, which collects), its twin for the loss (``"loss_actor"``), the critic, the cores.
+    """The actor (``"policy"``), what collects (``"collect"``: the actor and the critic's core), the actor's twin for the loss (``"loss_actor"``), the critic, the cores.
 
 ``"primers"()`` makes the transforms an env needs to carry the agent's state:
 the cores' primers and, with gSDE, the noise matrix's primer and redraws.
@@ -253,7 +254,12 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
     def primers():
         return [actor_core.make_tensordict_primer(), critic_core.make_tensordict_primer()] + [make() for make in noise]
 
-    return {"policy": actor(policy_modules), "loss_actor": actor(loss_modules), "critic": critic,
+    policy = actor(policy_modules)
+    # The collector runs the critic's core too, so that every stored step carries the critic's state
+    # (sb3-contrib's RecurrentPPO keeps both LSTMs' states): GAE and each training chunk start the
+    # critic from it, not from zero in the middle of an episode.
+    collect = TensorDictSequential(policy, critic_core)
+    return {"policy": policy, "collect": collect, "loss_actor": actor(loss_modules), "critic": critic,
             "cores": [actor_core, critic_core], "primers": primers}
 
 
@@ -274,7 +280,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr, eps=1e-5)  # sb3's Adam eps
     frames_per_batch = args.num_envs * args.steps
     batches = -(-args.frames // frames_per_batch)  # whole batches, at least --frames (as sb3 counts)
-    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=batches * frames_per_batch)
+    collector = Collector(env, agent["collect"], frames_per_batch=frames_per_batch, total_frames=batches * frames_per_batch)
     logger = CSVLogger(exp_name="ppo", log_dir=str(out / "logs"))
     eval_at = {max(1, round(batches * k / args.evals)) for k in range(1, args.evals + 1)}
     chunks, per_minibatch = frames_per_batch // args.seq_len, args.batch_size // args.seq_len
