@@ -257,6 +257,20 @@ def test_observation_mappings():
         AngleOnlyObservation("sqrt")
 
 
+def test_radians_give_the_angle_and_speed_in_physical_units():
+    env = make_swingup_env(3, full_observation=True, radians=True)
+    check_env_specs(env)
+    rollout = env.rollout(40, energy_pump)
+    obs, truth = rollout["next", "observation"], rollout["next", "truth"]
+    np.testing.assert_allclose(obs[..., 0], truth["theta"][..., 0], atol=1e-5)
+    np.testing.assert_allclose(obs[..., 1], truth["theta_dot"][..., 0], atol=1e-4)
+    assert rollout["observation"][:, 0].abs().max() == 0  # at rest, centred
+    wrapped = make_swingup_env(None, mapping="wrapped", radians=True).rollout(5, energy_pump)
+    assert wrapped["observation"][0].item() == pytest.approx(-math.pi)  # theta = 0 is the wrapped range's start
+    with pytest.raises(ValueError, match="radians"):
+        make_swingup_env(radians=True, mapping=lambda theta: theta / 10)
+
+
 @pytest.mark.parametrize("batch_size", [None, 4, (2, 3)])
 @pytest.mark.parametrize("full_observation", [False, True])
 def test_check_env_specs(batch_size, full_observation):

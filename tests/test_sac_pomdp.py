@@ -37,8 +37,9 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
     assert f"| {core} | 1 |" in (tmp_path / "summary.md").read_text()
     # policy.pt: load_policy rebuilds the actor, and it acts as it did at the end of training
     policy = load_policy(tmp_path / core / "seed0" / "policy.pt")
-    assert policy.metadata["seed"] == 0 and policy.metadata["config"]["full_observation"] == (core == "mlp")
-    ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, full_observation=core == "mlp")
+    config = policy.metadata["config"]
+    assert policy.metadata["seed"] == 0 and config == {"full_observation": core == "mlp", "radians": True}
+    ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, **config)
     assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)
     if core == "ctrnn":  # what recipes/play.py draws: the run, with the memory unit nearest the hidden speed
         out = write_swingup_gif(policy, tmp_path / "play.gif", seconds=1.0)
@@ -160,7 +161,7 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
     for argv, needle in ((["--core", "rnn"], "--core"), (["--burn-in", "40", "--slice-len", "40"], "--burn-in"),
                          (["--hide", "9"], "--hide"), (["--env", "swingup", "--hide", "0"], "--hide"),
                          (["--full-observation", "--hide", "2"], "--full-observation"), (["--utd", "0"], "--utd"),
-                         (["--buffer", "10"], "--buffer")):
+                         (["--buffer", "10"], "--buffer"), (["--radians"], "--radians")):
         with pytest.raises(SystemExit) as exc:
             sac.main(argv + ["--out", str(out)])
         assert exc.value.code == 2, argv

@@ -12,6 +12,7 @@ from torchrl.envs import (
     Compose,
     EnvBase,
     InitTracker,
+    ObservationNorm,
     RewardSum,
     StepCounter,
     TransformedEnv,
@@ -26,6 +27,8 @@ __all__ = ["SwingUpPendulumEnv", "make_swingup_env"]
 OVER_ROTATION = 2 * math.pi
 #: Scale of the angular velocity in ``make_swingup_env(full_observation=True)``.
 VELOCITY_SCALE = 1 / (8 * math.pi)
+#: The angle's span in rad that each named mapping sends to ``[0, 1]`` (``make_swingup_env(radians=True)``).
+ANGLE_SPANS = {"linear": 4 * math.pi, "wrapped": 2 * math.pi}
 
 _DEFAULT_SUBSTEPS = {"rk4": 10, "euler": 1000}
 
@@ -325,11 +328,11 @@ def swingup_env_kwargs(config) -> dict:
 
     Examples:
         >>> swingup_env_kwargs({"angle_mapping": "wrapped", "full_observation": False})
-        {'full_observation': False, 'mapping': 'wrapped', 'integrator': 'rk4'}
+        {'full_observation': False, 'mapping': 'wrapped', 'integrator': 'rk4', 'radians': False}
     """
     get = config.get if isinstance(config, dict) else lambda name, default: getattr(config, name, default)
     return {"full_observation": bool(get("full_observation", False)), "mapping": get("angle_mapping", "linear"),
-            "integrator": get("integrator", "rk4")}
+            "integrator": get("integrator", "rk4"), "radians": bool(get("radians", False))}
 
 
 def make_swingup_env(
@@ -338,6 +341,7 @@ def make_swingup_env(
     full_observation: bool = False,
     max_steps: int = 120,
     mapping: str | Callable[[torch.Tensor], torch.Tensor] = "linear",
+    radians: bool = False,
     **env_kwargs,
 ) -> TransformedEnv:
     """The pendulum as the paper uses it: 6 s trials that observe only the angle.
@@ -361,6 +365,12 @@ def make_swingup_env(
         max_steps: control steps per trial (default 120, Sec. 3).
         mapping: angle normalisation of :class:`AngleOnlyObservation`
             (``"linear"``, ``"wrapped"`` or a callable).
+        radians: the observation back in physical units, centred: an
+            :class:`~torchrl.envs.ObservationNorm` after it maps ``0.5`` to 0 and
+            the angle's ``[0, 1]`` to its span in rad (``linear``: ``[-2 pi, 2 pi]``,
+            so the angle itself; ``wrapped``: ``[-pi, pi]``), the speed to rad/s. For
+            learners whose inputs want unit scale (an MLP, a GRU); the paper's
+            sigmoid network reads ``[0, 1]`` (the default).
         **env_kwargs: passed to :class:`SwingUpPendulumEnv` (``mass``,
             ``integrator``, ...).
 
@@ -372,10 +382,15 @@ def make_swingup_env(
         >>> "theta_dot" in env.observation_spec.keys()
         False
     """
+    if radians and mapping not in ANGLE_SPANS:
+        raise ValueError(f"radians=True needs mapping 'linear' or 'wrapped' (a known span), got {mapping!r}.")
     env = SwingUpPendulumEnv(batch_size=batch_size, **env_kwargs)
     observation = AngleOnlyObservation(
         mapping, velocity_scale=VELOCITY_SCALE if full_observation else None
     )
-    return TransformedEnv(
-        env, Compose(StepCounter(max_steps), observation, InitTracker(), RewardSum())
-    )
+    transforms = [StepCounter(max_steps), observation]
+    if radians:
+        scale = [1.0 / ANGLE_SPANS[mapping]] + ([VELOCITY_SCALE] if full_observation else [])
+        transforms.append(ObservationNorm(loc=torch.full((len(scale),), 0.5), scale=torch.tensor(scale),
+                                          in_keys=["observation"], standard_normal=True))
+    return TransformedEnv(env, Compose(*transforms, InitTracker(), RewardSum()))

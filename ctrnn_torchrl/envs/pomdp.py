@@ -36,13 +36,13 @@ def episode_steps(task: str) -> int:
 
 
 def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: int | None = None,
-                  full_observation: bool = False) -> TransformedEnv:
+                  full_observation: bool = False, radians: bool = False) -> TransformedEnv:
     """``num_envs`` copies of ``task`` as one env of batch ``(num_envs,)``, env ``k`` seeded ``seed + k``.
 
     ``task`` is :data:`SWINGUP` (:func:`~ctrnn_torchrl.envs.make_swingup_env`:
     the angle alone in ``[0, 1]``, reward in ``[0, 1]``, the truth under
     ``("truth", ...)``; with ``full_observation`` the speed too, the fully
-    observed reference) or a Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env`
+    observed reference; with ``radians`` in rad and rad/s, centred) or a Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env`
     with the entries ``hide`` removed, on the task's own scales). Both end with
     ``RewardSum`` (``"episode_reward"``, the task's own reward).
 
@@ -56,10 +56,12 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
     if task == SWINGUP:
         if hide:
             raise ValueError("hide: the swing-up observes the angle alone already.")
-        env = make_swingup_env(num_envs, full_observation=full_observation)
+        env = make_swingup_env(num_envs, full_observation=full_observation, radians=radians)
         if seed is not None:
             env.set_seed(seed)
     else:
+        if full_observation or radians:
+            raise ValueError("full_observation and radians are the swing-up's; a Gymnasium task shows what hide leaves.")
         env = make_gym_env(task, num_envs, hide=list(hide), seeds=seed)
     if "episode_reward" not in env.observation_spec.keys():
         env.append_transform(RewardSum())

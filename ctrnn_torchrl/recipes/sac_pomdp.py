@@ -61,10 +61,13 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 #: Settings per task: sb3's SAC defaults (lr 3e-4, two hidden layers of 256 in each head, one update
 #: per collected step, 256 transitions a batch: here 8 slices x 32 steps, the first 8 a burn-in; tau
 #: 0.005, gamma 0.99), the recurrent cores of 64 units. frames_per_batch: steps collected between rounds
-#: of updates (the swing-up: one 6 s trial); utd: updates per collected step.
+#: of updates (the swing-up: one 6 s trial); utd: updates per collected step. radians (the swing-up's
+#: observation in rad and rad/s, centred, not the paper's [0, 1]): on [0, 1] neither sb3's SAC nor this
+#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did.
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                  lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800),
+                  lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
+                  radians=True),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
 }
@@ -101,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
         ("buffer", int, "replay capacity in steps"), ("eval-every", int, "steps between evaluations"),
     ):
         p.add_argument(f"--{name}", type=kind, default=None, help=f"{text} (default: the task's)")
+    p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
+                   help="the swing-up's observation in rad (and rad/s), centred; --no-radians: the paper's [0, 1] "
+                        "(default: the task's)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
@@ -122,6 +128,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error("--hide: the swing-up observes the angle alone already; --hide is for --env gym")
         args.task, args.hide = SWINGUP, []
     else:
+        if args.radians:
+            parser.error("--radians is the swing-up's (--env swingup)")
         if args.full_observation and args.hide:
             parser.error("--full-observation hides nothing: drop --hide")
         try:
@@ -133,6 +141,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
         if getattr(args, name) is None:
             setattr(args, name, value)
+    args.radians = bool(args.radians)
     for name in ("frames", "hidden", "head", "frames_per_batch", "slices", "slice_len", "buffer", "eval_every",
                  "eval_episodes"):
         if getattr(args, name) < 1:
@@ -212,9 +221,9 @@ def update(loss_fn, optims, updater, batch) -> dict:
     return {k: v.detach() for k, v in losses.items()}
 
 
-def robust_test(actor, full_observation: bool = False) -> bool:
+def robust_test(actor, full_observation: bool = False, radians: bool = False) -> bool:
     """The swing-up's 20 s test: noise-free from rest, the last 15 s within 10 degrees of upright (``docs/readings.md``)."""
-    env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation)
+    env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation, radians=radians)
     for p in primers(actor):
         env.append_transform(p)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
@@ -230,7 +239,8 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     """One SAC run of memory ``kind`` with ``seed``; writes ``out/metrics.json`` and ``out/logs``; returns the metrics."""
     torch.manual_seed(seed)
     full = args.full_observation and args.task == SWINGUP
-    env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, full_observation=full)
+    swingup = {"full_observation": full, "radians": args.radians} if args.task == SWINGUP else {}
+    env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, **swingup)
     agent = make_agent(kind, args, env)
     actor = agent["policy"]
     for p in primers(actor):
@@ -254,8 +264,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     next_eval = args.eval_every
 
     def evaluate(episodes: int) -> dict:
-        return evaluate_policy(args.task, actor, hide=args.hide, primers=primers(actor), episodes=episodes,
-                               **({"full_observation": True} if full else {}))
+        return evaluate_policy(args.task, actor, hide=args.hide, primers=primers(actor), episodes=episodes, **swingup)
 
     t_start = t_collect = time.perf_counter()
     for batch in collector:
@@ -315,13 +324,13 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
         metrics["first_balance_wall_s"] = first_balance_wall
-        metrics["robust_balance"] = robust_test(actor, full)
+        metrics["robust_balance"] = robust_test(actor, full, args.radians)
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
     save_agent_policy(actor, agent["spec"], out / "policy.pt", metadata={
         "agent": f"SAC, {name}", "name": f"seed {seed}", "trials": frames // 120 if args.task == SWINGUP else None,
         "task": args.task, "hide": args.hide, "seed": seed, "frames": frames,
-        "config": {"full_observation": full}, "memory_key": None if kind == "mlp" else "actor_embed"})
+        "config": swingup, "memory_key": None if kind == "mlp" else "actor_embed"})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
 
