@@ -65,3 +65,32 @@ def test_bad_flags_exit_2():
         with pytest.raises(SystemExit) as exc:
             peers.parse_args(argv)
         assert exc.value.code == 2
+
+
+_sac_spec = importlib.util.spec_from_file_location("sac_peer", ROOT / "benchmarks" / "sac_peer.py")
+sac_peer = importlib.util.module_from_spec(_sac_spec)
+_sac_spec.loader.exec_module(sac_peer)
+
+
+def test_the_sac_peer_writes_the_recipes_fields_and_is_scored_by_the_recipes_protocol(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    # two trials (sb3 starts updating after 100 steps), an evaluation after each
+    assert sac_peer.main(["--frames", "240", "--eval-every", "120", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / sac_peer.CORE / "seed0" / "metrics.json").read_text())
+    assert m["core"] == sac_peer.CORE and m["task"] == "swingup" and m["frames"] == 240 and m["full_observation"]
+    assert [e["frames"] for e in m["evals"]] == [120, 240] and m["final_eval_return"] == m["evals"][-1]["return_mean"]
+    assert [c["frames"] for c in m["balance_checks"]] == [120, 240] and isinstance(m["robust_balance"], bool)
+    assert m["steps_per_s"] > 0 and m["settings"]["radians"] is True
+    assert f"| {sac_peer.CORE} | 1 |" in (tmp_path / "summary.md").read_text()
+    # the recipe's evaluation of an sb3 model is sb3's own deterministic rollout in the Gymnasium twin of the env
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", sac_peer.gym_swingup(True, True), seed=1, device="cpu", learning_starts=10**9)
+    env = sac_peer.gym_swingup(True, True)
+    obs, _ = env.reset()
+    total, done = 0.0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(model.predict(obs, deterministic=True)[0])
+        total, done = total + reward, terminated or truncated
+    ev = evaluate_policy("swingup", sac_peer.as_policy(model), episodes=2, full_observation=True, radians=True)
+    assert ev["returns"] == pytest.approx([total, total], abs=1e-5) and ev["lengths"] == [120, 120]
