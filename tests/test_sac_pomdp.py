@@ -33,6 +33,7 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
     assert (m["first_balance_wall_s"] is None) == (m["first_balance_trial"] is None)
     assert isinstance(m["robust_balance"], bool) and m["steps_per_s"] > 0
     assert m["core_parameters"] > 0 and m["full_observation"] == (core == "mlp")
+    assert m["burn_in"] == (0 if core == "mlp" else 3)  # no state to warm in an MLP: every step of a slice counts
     assert list((tmp_path / core / "seed0" / "logs").rglob("loss_qvalue.csv"))
     assert f"| {core} | 1 |" in (tmp_path / "summary.md").read_text()
     # policy.pt: load_policy rebuilds the actor, and it acts as it did at the end of training

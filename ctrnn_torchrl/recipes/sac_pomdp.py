@@ -13,7 +13,7 @@ end::
 Every core of every network starts each slice from the zero state: the
 sampler marks its first step ``"is_init"`` (and the recipe the first step of
 its ``"next"`` half), and the first ``--burn-in`` steps only warm the state —
-their loss terms are masked out. Stored states are not used: the critics never
+their loss terms are masked out (an MLP has no state to warm: all its steps count). Stored states are not used: the critics never
 act, so they have none, and the actor's are those of an older policy.
 
 Evaluation (:mod:`ctrnn_torchrl.analysis.evaluation`): ``--eval-episodes``
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("frames-per-batch", int, "steps collected between rounds of updates"),
         ("init-random-frames", int, "steps of uniformly random actions first"),
         ("slices", int, "slices per update"), ("slice-len", int, "steps per slice (L)"),
-        ("burn-in", int, "first steps of a slice that only warm the state (B < L)"),
+        ("burn-in", int, "first steps of a slice that only warm the state (B < L; none for --core mlp)"),
         ("utd", float, "updates per collected step"), ("lr", float, "Adam learning rate (actor, critics, alpha)"),
         ("gamma", float, "discount"), ("tau", float, "target critics' soft-update rate"),
         ("buffer", int, "replay capacity in steps"), ("eval-every", int, "steps between evaluations"),
@@ -246,8 +246,8 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     for p in primers(actor):
         env.append_transform(p)
     loss_fn = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
-                               critic_core=agent["critic_core"], burn_in=args.burn_in, num_qvalue_nets=2,
-                               loss_function="l2", alpha_init=1.0)
+                               critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
+                               num_qvalue_nets=2, loss_function="l2", alpha_init=1.0)
     loss_fn.make_value_estimator(gamma=args.gamma)
     updater = SoftUpdate(loss_fn, tau=args.tau)
     actor_params = list(loss_fn.actor_network_params.values(True, True)) + list(loss_fn.actor_core.parameters())
@@ -308,7 +308,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     collector.shutdown()
     metrics = {
         "core": kind, "seed": seed, "task": args.task, "hidden": args.hide, "frames": frames, "updates": updates,
-        "full_observation": bool(args.full_observation),
+        "full_observation": bool(args.full_observation), "burn_in": loss_fn.burn_in,
         "final_eval_return": evals[-1]["return_mean"], "final_eval_std": evals[-1]["return_std"],
         "final_eval_episodes": args.eval_episodes, "evals": evals,
         "steps_per_s": frames / (clock["collect"] + clock["train"]), "wall_s": time.perf_counter() - t_start,
