@@ -42,8 +42,9 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
     ``task`` is :data:`SWINGUP` (:func:`~ctrnn_torchrl.envs.make_swingup_env`:
     the angle alone in ``[0, 1]``, reward in ``[0, 1]``, the truth under
     ``("truth", ...)``; with ``full_observation`` the speed too, the fully
-    observed reference; with ``radians`` in rad and rad/s, centred) or a Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env`
-    with the entries ``hide`` removed, on the task's own scales). Both end with
+    observed reference; with ``radians`` in rad and rad/s, centred) or a
+    Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env` with the entries
+    ``hide`` removed, on the task's own scales). Both end with
     ``RewardSum`` (``"episode_reward"``, the task's own reward).
 
     Examples:

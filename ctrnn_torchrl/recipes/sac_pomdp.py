@@ -13,8 +13,10 @@ end::
 Every core of every network starts each slice from the zero state: the
 sampler marks its first step ``"is_init"`` (and the recipe the first step of
 its ``"next"`` half), and the first ``--burn-in`` steps only warm the state —
-their loss terms are masked out (an MLP has no state to warm: all its steps count). Stored states are not used: the critics never
-act, so they have none, and the actor's are those of an older policy.
+their loss terms are masked out (an MLP has no state to warm: all its steps
+count). Stored states are not used: the critics never act, so they have none,
+and the actor's are those of an older policy. The swing-up's observation is in
+rad (``make_swingup_env(radians=True)``; ``--no-radians``: the paper's ``[0, 1]``).
 
 Evaluation (:mod:`ctrnn_torchrl.analysis.evaluation`): ``--eval-episodes``
 noise-free episodes of the deterministic action from the seeded starts, the
