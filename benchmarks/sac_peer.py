@@ -157,7 +157,7 @@ def train(args, seed: int, out: Path) -> dict:
         "first_balance_steps": first["frames"],
         "first_balance_trial": None if first["frames"] is None else first["frames"] // TRIAL,
         "first_balance_wall_s": first["wall_s"],
-        "robust_balance": robust_test(policy, full, args.radians), "balance_checks": balances,
+        "robust_balance": robust_test(policy, **env_kwargs), "balance_checks": balances,
         "settings": {"source": "stable-baselines3 SAC defaults", "radians": args.radians, "env": SWINGUP},
     }
     metrics["first_balance_trials"] = metrics["first_balance_trial"]

@@ -326,7 +326,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
         metrics["first_balance_wall_s"] = first_balance_wall
-        metrics["robust_balance"] = robust_test(actor, full, args.radians)
+        metrics["robust_balance"] = robust_test(actor, **swingup)
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
     save_agent_policy(actor, agent["spec"], out / "policy.pt", metadata={
