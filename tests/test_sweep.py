@@ -2,6 +2,7 @@
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -90,7 +91,7 @@ def test_a_sweep_has_a_row_per_setting_and_each_learner_as_the_recipe_alone(whol
         assert [r.split(",")[column] for r in rows[1:]] == ["2", "4"]
 
 
-def test_a_sweep_killed_mid_way_resumes_to_the_same_learners_each_trial_once(ray_address, alone, tmp_path):
+def test_a_sweep_killed_mid_way_resumes_to_the_same_learners_each_trial_once(ray_address, alone, tmp_path, capsys):
     out = tmp_path / "killed"
     # the driver SIGKILLed at Tune's third result (patched in from outside by tests/faults.py)
     cmd = [sys.executable, str(ROOT / "tests" / "faults.py"), "kill-at-result:3", str(SWEEP), *TINY, "--no-figures",
@@ -106,7 +107,8 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_learners_each_trial_once(ray
     assert proc.returncode == -signal.SIGKILL, err[-3000:]
     assert not (out / "summary.md").exists()
     assert any((out / "tune" / label / "checkpoint.pt").exists() for label in SETTINGS)
-    assert sweep_recipe.main([*TINY, "--no-figures", "--out", str(out)]) == 0
+    code = sweep_recipe.main([*TINY, "--no-figures", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err[-3000:]  # (the trials' errors, named)
     got = metrics(out)
     for name in LEARNERS:
         for key in KEYS:
@@ -115,6 +117,26 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_learners_each_trial_once(ray
         assert [line.split(",")[0] for line in log.read_text().split()] == ["2", "4"]  # each update once
     summary = (out / "summary.md").read_text()
     assert all(f"| {label} | 2 |" in summary for label in SETTINGS)
+
+
+def test_a_resume_needs_no_tune_checkpoint_folder_only_each_trials_own_checkpoint(whole, tmp_path, capsys):
+    # A driver killed between Tune deleting a trial's older checkpoint folder (num_to_keep) and saving its
+    # experiment state leaves a state that names a folder no longer there; Tune's own restore of that trial
+    # then fails at every retry ("Could not recover from checkpoint as it does not exist"). The trials
+    # resume from their own checkpoint.pt, so no Tune checkpoint folder may be needed.
+    out = tmp_path / "copy"
+    shutil.copytree(whole, out)
+    for folder in (out / "tune").glob("*/checkpoint_*"):
+        shutil.rmtree(folder)
+    argv = list(TINY)
+    argv[argv.index("--max-trials") + 1] = "6"  # a larger budget: the finished trials continue
+    code = sweep_recipe.main([*argv, "--no-figures", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err[-3000:]
+    got = metrics(out)
+    for name in LEARNERS:
+        assert got[name]["trials_total"] == 6, name
+        log = out / "tune" / name.split("_", 1)[1] / "logs" / name / "scalars" / "return.csv"
+        assert [line.split(",")[0] for line in log.read_text().split()] == ["2", "4", "6"]
 
 
 def test_resuming_a_sweep_with_other_settings_is_refused_before_anything_changes(whole, capsys):

@@ -42,7 +42,6 @@ import json
 import os
 import signal
 import statistics
-import tempfile
 import threading
 from pathlib import Path
 from typing import Sequence
@@ -159,9 +158,14 @@ def train_setting(config: dict, options: dict) -> None:
     the ``config``), the ``budget`` (``max_trials``, ``until_balanced``,
     ``until_hold``), the :class:`SwingUpRun` keywords (``run``) and the torch
     ``threads``. Resumes from the trial's ``checkpoint.pt`` if there is one,
-    reports after every update (with a Tune checkpoint, a pointer holding the
-    trials done, whenever ``checkpoint.pt`` was written), and at the end writes
-    the learners' outputs and their records (``records.pt``) for the summary.
+    reports after every update, and at the end writes the learners' outputs and
+    their records (``records.pt``) for the summary. It reports no Tune
+    checkpoint: ``checkpoint.pt`` is the trial's whole state, and Tune restarts
+    a failed or resumed trial afresh, which then resumes from it. (A Tune
+    checkpoint folder would add nothing and could be lost: a driver killed
+    between Tune deleting a trial's older one, ``num_to_keep``, and saving its
+    experiment state names a folder no longer there, and Tune's restore of
+    that trial fails at every retry.)
     """
     from ray import tune
 
@@ -176,13 +180,7 @@ def train_setting(config: dict, options: dict) -> None:
     run.open(wait=float(options.get("lock_wait", TRIAL_LOCK_WAIT)))  # held to the end of the trial
 
     def report(result: dict) -> None:
-        metrics = progress_metrics(run, result)
-        if not result["saved"]:
-            tune.report(metrics)
-            return
-        with tempfile.TemporaryDirectory() as tmp:
-            (Path(tmp) / "progress.json").write_text(json.dumps({"trials": run.trial, "state": "../checkpoint.pt"}))
-            tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(tmp))
+        tune.report(progress_metrics(run, result))
 
     try:
         run.run(int(budget["max_trials"]), until_balanced=bool(budget["until_balanced"]),
@@ -379,6 +377,7 @@ class RaySweep:
                                             {"cpu": self.threads})
             if restore:
                 kind = tune.ResumeConfig.ResumeType
+                # a trial has no Tune checkpoint: resumed, Tune runs train_setting again, which resumes from checkpoint.pt
                 resume = tune.ResumeConfig(finished=kind.RESUME if budget_changed else kind.SKIP,
                                            unfinished=kind.RESUME, errored=kind.RESUME)
                 tuner = tune.Tuner.restore(str(self.experiment), trainable, _resume_config=resume)
@@ -390,7 +389,6 @@ class RaySweep:
                     run_config=tune.RunConfig(
                         name=EXPERIMENT, storage_path=str(self.out), verbose=self.verbose,
                         failure_config=tune.FailureConfig(max_failures=self.max_failures),
-                        checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
                     ),
                 )
             results = tuner.fit()
