@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -332,6 +333,25 @@ def test_hide_observation_on_gym_pendulum():
     assert torch.equal(hidden, full.rollout(5, policy)["next", "observation"][:, :2])
     negative = TransformedEnv(GymEnv("Pendulum-v1"), HideObservation([-1]))
     assert negative.observation_spec["observation"] == spec
+
+
+def test_a_gym_box_action_is_clipped_into_the_task_and_kept_as_written():
+    # MountainCarContinuous-v0 pushes with clip(a, -1, 1) but charges 0.1 a^2 for the a it is given:
+    # unclipped, a Gaussian policy's a = 3 cost 0.9 a step for the force of 1 (sb3 clips before the task).
+    from ctrnn_torchrl.envs import make_gym_env
+
+    rewards, observations = {}, {}
+    for a in (1.0, 3.0, -5.0, -1.0):
+        env = make_gym_env("MountainCarContinuous-v0", 2, hide=[1], seeds=0)
+        push = torch.full((2, 1), a)
+        policy = TensorDictModule(lambda obs: push.clone(), in_keys=["observation"], out_keys=["action"])
+        rollout = env.rollout(4, policy)
+        assert torch.equal(rollout["action"], torch.full((2, 4, 1), a))  # the policy's action, kept for the loss
+        rewards[a], observations[a] = rollout["next", "reward"], rollout["next", "observation"]
+    assert torch.equal(rewards[3.0], rewards[1.0]) and torch.equal(observations[3.0], observations[1.0])
+    assert torch.equal(rewards[-5.0], rewards[-1.0]) and torch.equal(observations[-5.0], observations[-1.0])
+    torch.testing.assert_close(rewards[1.0], torch.full((2, 4, 1), -0.1))
+    assert make_gym_env("Pendulum-v1", 1).action_spec == GymEnv("Pendulum-v1").action_spec.expand(1, 1)
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,9 @@ from typing import Sequence
 
 import torch
 from torchrl.data import Bounded, Categorical, OneHot
-from torchrl.envs import GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv
+from torchrl.envs import (
+    ClipTransform, GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv,
+)
 
 from .transforms import HideObservation
 
@@ -112,7 +114,8 @@ def make_gym_env(
     The chain is::
 
         gymnasium.make_vec(env_id, num_envs, vectorization_mode="sync", autoreset disabled)
-        -> GymWrapper -> HideObservation(hide) (if any)
+        -> GymWrapper -> ClipTransform (a box action, into the task only)
+        -> HideObservation(hide) (if any)
         -> ObservationNorm + RewardScaling to [0, 1] (if unit_range)
         -> StepCounter(max_steps) -> InitTracker
 
@@ -122,6 +125,14 @@ def make_gym_env(
     mask, as a :class:`~torchrl.collectors.Collector` sends), so the env serves
     both whole-batch rollouts and collectors. ``"is_init"`` marks each episode's
     first step: the recurrent modules reset their state there.
+
+    A box action is clipped to the action space's bounds on its way into the
+    task, as Stable-Baselines3 clips its policies' actions (and Gymnasium's
+    ``ClipAction`` does); the tensordict keeps the action as the policy wrote it,
+    so a loss scores that one. Some tasks pay for the action unclipped
+    (MountainCarContinuous-v0 costs ``0.1 a^2`` a step for any ``a``, while it
+    pushes with ``clip(a, -1, 1)``): an unbounded policy, a Gaussian or gSDE,
+    would pay for force it does not get.
 
     ``unit_range=True`` maps ``"observation"`` to ``[0, 1]`` from the visible
     entries' bounds (they must be finite) and the reward to ``[0, 1]`` from
@@ -152,6 +163,10 @@ def make_gym_env(
         >>> rollout = env.rollout(5)
         >>> rollout["is_init"][:, 0].all().item(), rollout["step_count"][0, -1].item()
         (True, 4)
+        >>> car = make_gym_env("MountainCarContinuous-v0", 1, hide=[1], seeds=0)
+        >>> step = car.step(car.reset().set("action", torch.full((1, 1), 3.0)))  # pushes with 1, pays for 1
+        >>> round(step["next", "reward"].item(), 3), step["action"].item()
+        (-0.1, 3.0)
         >>> cartpole = make_gym_env("CartPole-v1", 2, hide=[1, 3], unit_range=True, seeds=[7, 8])
         >>> type(cartpole.action_spec).__name__, cartpole.observation_spec["observation"].shape
         ('OneHot', torch.Size([2, 2]))
@@ -196,6 +211,8 @@ def make_gym_env(
     action = env.action_spec_unbatched
     if not isinstance(action, (Bounded, Categorical, OneHot)):
         raise ValueError(f"{env_id}: needs a box or discrete action space, got the action spec {action}.")
+    if isinstance(action, Bounded) and action.dtype.is_floating_point:
+        env.append_transform(ClipTransform(in_keys_inv=["action"], low=action.space.low, high=action.space.high))
     if hide:
         env.append_transform(HideObservation(list(hide)))
     if unit_range:
