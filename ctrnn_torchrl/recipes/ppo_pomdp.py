@@ -63,32 +63,36 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 #: steps: per env and batch (rl-zoo's n_steps); batch_size: steps per minibatch; seq_len: the chunks a
 #: minibatch is cut in (sb3 cuts sequences at batch_size or at an episode start, padding them; here
 #: fixed chunks, each from its stored state, reset inside at an episode start); gsde: steps between noise
-#: draws (sb3's sde_sample_freq; 0: a state-independent std instead); lr/clip_schedule "linear": rl-zoo's lin_.
+#: draws (sb3's sde_sample_freq; 0: a state-independent std instead); lr/clip_schedule "linear": rl-zoo's lin_;
+#: activation: of the actor's and the critic's hidden layer (rl-zoo's activation_fn, else sb3's default tanh).
 TASK_DEFAULTS = {
     "Pendulum-v1": dict(  # PendulumNoVel-v1; lr_schedule "linear", not rl-zoo's constant: on tuning seeds
         # 5-7 the constant rate's final policy dips (docs/ppo_pomdp.md), the linear decay steadies it
         num_envs=4, steps=1024, batch_size=128, seq_len=128, epochs=10, gamma=0.9, lmbda=0.95, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-        gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64),
+        gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu"),
     "CartPole-v1": dict(  # CartPoleNoVel-v1; ctrnn_tau: the CTRNN's tau spread log-evenly over 1.5-10 steps, one
         # per unit (not rl-zoo's: the CTRNN's own), which did better than one tau of 2 on tuning seeds 5-7
         num_envs=8, steps=32, batch_size=256, seq_len=32, epochs=20, gamma=0.98, lmbda=0.8, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="linear", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-        gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, ctrnn_tau=(1.5, 10.0)),
-    "MountainCarContinuous-v0": dict(  # MountainCarContinuousNoVel-v0
+        gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu",
+        ctrnn_tau=(1.5, 10.0)),
+    "MountainCarContinuous-v0": dict(  # MountainCarContinuousNoVel-v0 (no activation_fn: sb3's tanh)
         num_envs=8, steps=1024, batch_size=256, seq_len=256, epochs=10, gamma=0.9999, lmbda=0.9, lr=7.77e-5,
         lr_schedule="constant", clip=0.1, clip_schedule="constant", ent_coef=0.00429, vf_coef=0.19, max_grad_norm=5.0,
-        gsde=8, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=32, head=64),
+        gsde=8, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=32, head=64, activation="tanh"),
     SWINGUP: dict(  # the paper's task; not in rl-zoo: Pendulum's settings on 16 whole 120-step trials per batch
         num_envs=16, steps=120, batch_size=480, seq_len=120, epochs=10, gamma=0.98, lmbda=0.95, lr=1e-3,
         lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-        gsde=4, log_std_init=0.0, norm_obs=False, norm_reward=True, hidden=64, head=64),
+        gsde=4, log_std_init=0.0, norm_obs=False, norm_reward=True, hidden=64, head=64, activation="relu"),
 }
 #: Other Gymnasium ids: sb3's PPO defaults, with rl-zoo's recurrent layout.
 GENERIC_DEFAULTS = dict(
     num_envs=8, steps=128, batch_size=256, seq_len=128, epochs=10, gamma=0.99, lmbda=0.95, lr=3e-4,
     lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-    gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64)
+    gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="tanh")
+#: The heads' activations by name.
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 # ----------------------------------------------------------------------------- command line
@@ -121,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("log-std-init", float, "the initial log std of the exploration noise"),
     ):
         p.add_argument(f"--{name}", type=kind, default=None, help=f"{text} (default: the task's)")
+    p.add_argument("--activation", choices=tuple(ACTIVATIONS), default=None,
+                   help="the actor's and the critic's hidden layer (default: the task's)")
     for name in ("lr", "clip"):
         p.add_argument(f"--{name}-schedule", choices=("constant", "linear"), default=None,
                        help=f"{name} constant or falling linearly to 0 over the run (default: the task's)")
@@ -198,9 +204,9 @@ def make_env(args, seed: int) -> tuple:
     return env, obs_norm
 
 
-def mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
-    """``n_in -> n_hidden (ReLU) -> n_out``: rl-zoo's ``net_arch=dict(pi=[64], vf=[64])``, ``activation_fn=nn.ReLU``."""
-    return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_out))
+def mlp(n_in: int, n_hidden: int, n_out: int, activation: str = "relu") -> nn.Sequential:
+    """``n_in -> n_hidden (activation) -> n_out``: rl-zoo's ``net_arch=dict(pi=[64], vf=[64])`` and ``activation_fn``."""
+    return nn.Sequential(nn.Linear(n_in, n_hidden), ACTIVATIONS[activation](), nn.Linear(n_hidden, n_out))
 
 
 def make_agent(kind: str, args, env) -> dict:
@@ -218,7 +224,8 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
     actor_core = make_core(kind, obs_size, args.hidden, prefix="actor", ctrnn=args.ctrnn if kind == "ctrnn" else None)
     critic_core = make_core(kind, obs_size, args.hidden, prefix="critic", ctrnn=args.ctrnn if kind == "ctrnn" else None)
     noise = []  # the gSDE noise's primer and redraws
-    latent = TensorDictModule(nn.Sequential(nn.Linear(args.hidden, args.head), nn.ReLU()), ["actor_embed"], ["actor_latent"])
+    latent = TensorDictModule(nn.Sequential(nn.Linear(args.hidden, args.head), ACTIVATIONS[args.activation]()),
+                              ["actor_embed"], ["actor_latent"])
     if isinstance(spec, Bounded):
         n = spec.shape[-1]
         mean = TensorDictModule(nn.Linear(args.head, n), ["actor_latent"], ["loc"])
@@ -249,7 +256,8 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
         return ProbabilisticActor(TensorDictSequential(*modules), in_keys=dist_keys, spec=spec,
                                   distribution_class=dist, distribution_kwargs=dist_kwargs, return_log_prob=True)
 
-    critic = TensorDictSequential(critic_core, ValueOperator(mlp(args.hidden, args.head, 1), in_keys=["critic_embed"]))
+    critic = TensorDictSequential(critic_core, ValueOperator(mlp(args.hidden, args.head, 1, args.activation),
+                                                            in_keys=["critic_embed"]))
 
     def primers():
         return [actor_core.make_tensordict_primer(), critic_core.make_tensordict_primer()] + [make() for make in noise]
