@@ -158,6 +158,18 @@ def test_the_task_tables_ctrnn_tau_and_set_over_it():
     assert ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn["tau"] == 2.0
 
 
+@pytest.mark.parametrize("env_id, extra, layer", [
+    ("Pendulum-v1", [], torch.nn.ReLU),  # rl-zoo's activation_fn=nn.ReLU
+    ("MountainCarContinuous-v0", [], torch.nn.Tanh),  # rl-zoo sets none: sb3's default
+    ("MountainCarContinuous-v0", ["--activation", "relu"], torch.nn.ReLU),
+])
+def test_the_heads_activation_is_the_tasks_or_the_flags(env_id, extra, layer):
+    args, _, _, agent = _agent("gru", env_id, extra)
+    heads = [agent["policy"], agent["critic"]]
+    kinds = {type(m) for h in heads for m in h.modules() if isinstance(m, (torch.nn.ReLU, torch.nn.Tanh))}
+    assert kinds == {layer} and args.activation == layer.__name__.lower()
+
+
 def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
     out = tmp_path / "run"
     cases = [
