@@ -550,6 +550,22 @@ def test_ctrnn_module_fused_matches_the_autograd_scan():
         torch.testing.assert_close(q.grad, p.grad, atol=1e-5, rtol=1e-4, msg=name)
 
 
+def test_a_centred_ctrnn_writes_its_activations_minus_a_half_and_runs_the_same_state():
+    """CTRNNModule(centred=True): ``out_key`` is the plain module's minus 0.5 (zero-centred), the state the same."""
+    torch.manual_seed(0)
+    plain = CTRNNModule(input_size=2, hidden_size=6, out_key="embed", fused=True)
+    centred = CTRNNModule(input_size=2, hidden_size=6, out_key="embed", fused=True, centred=True)
+    centred.load_state_dict(plain.state_dict())
+    is_init = torch.zeros(2, 9, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    td = TensorDict({"observation": torch.randn(2, 9, 2), "is_init": is_init}, [2, 9])
+    with set_recurrent_mode(True):
+        a, b = plain(td.clone()), centred(td.clone())
+    torch.testing.assert_close(b["embed"], a["embed"] - 0.5)
+    torch.testing.assert_close(b["next", "recurrent_state_ctrnn"], a["next", "recurrent_state_ctrnn"])
+    assert (b["embed"] < 0).any() and (b["embed"] > 0).any()
+
+
 # --------------------------------------------------------------------------- the GRU-style call
 
 

@@ -178,7 +178,7 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         (["--set", "tau=0.5"], "tau"),
         (["--set", "tau=[2,3]"], "one per unit"),
         (["--set", "depth=3"], "NAME=VALUE"),
-        (["--set", "learn_tau=yes"], "learn_tau"),
+        (["--set", "learn_tau=yes"], "learn_tau"), (["--set", "centred=1"], "centred"),
         (["--set", "learn_tau=True", "tau=1"], "tau > 1"),
         (["--seq-len", "100"], "--seq-len"),
         (["--batch-size", "100"], "--batch-size"),

@@ -28,8 +28,9 @@ KINDS = CORES + ("mlp",)
 
 #: The CTRNN's settings as a memory (``make_core(..., ctrnn=...)`` overrides them): tau in control
 #: steps (one value, or one per unit), learnt or not, the gain psi of Eq. 9, and the init gain of
-#: :func:`init_ctrnn` (0: the cell's own init).
-CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0}
+#: :func:`init_ctrnn` (0: the cell's own init), and whether the features are centred
+#: (``CTRNNModule(centred=True)``: the activations minus 0.5, zero after a reset).
+CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0, "centred": False}
 
 
 def make_core(
@@ -90,7 +91,8 @@ def make_core(
         raise ValueError(f"unknown CTRNN settings {sorted(unknown)}; known: {', '.join(CTRNN_DEFAULTS)}.")
     c = {**CTRNN_DEFAULTS, **(ctrnn or {})}
     core = CTRNNModule(input_size, h, 0, h, feedback=range(h), tau=c["tau"], learn_tau=c["learn_tau"], psi=c["psi"],
-                       in_key=in_key, out_key=out_key, context_key=None, recurrent_state=f"{prefix}_state", fused=True)
+                       in_key=in_key, out_key=out_key, context_key=None, recurrent_state=f"{prefix}_state", fused=True,
+                       centred=c["centred"])
     if c["init_gain"] > 0:
         init_ctrnn(core.cell, c["init_gain"])
     return core
@@ -149,9 +151,9 @@ def parse_ctrnn_settings(items: Sequence[str], hidden: int, base: dict | None = 
         except (ValueError, SyntaxError):
             raise ValueError(f"{name}: not a Python literal: {text!r}") from None
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if name == "learn_tau":
+        if name in ("learn_tau", "centred"):
             if not isinstance(value, bool):
-                raise ValueError(f"learn_tau: expected True or False, got {text!r}")
+                raise ValueError(f"{name}: expected True or False, got {text!r}")
         elif name == "tau":
             values = list(value) if isinstance(value, (list, tuple)) else [value]
             if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 1

@@ -138,6 +138,10 @@ class CTRNNModule(TensorDictModuleBase):
             kernels where they are built). The same values, many times faster to
             differentiate over long sequences, but first-order only and not
             under :func:`torch.vmap`. Defaults to ``False``.
+        centred: write ``O(t+1) - 0.5`` to ``out_key`` (in ``(-0.5, 0.5)``,
+            ``0`` after a reset, as a GRU's output), for a memory whose
+            features feed a head; the fed-back outputs and the state are
+            unchanged. Defaults to ``False`` (the paper's activations).
         device: where the parameters are made (and the primer's spec lies).
             Defaults to torch's default device.
         dtype: the parameters' (and the primer's and inputs') floating dtype.
@@ -210,6 +214,7 @@ class CTRNNModule(TensorDictModuleBase):
         default_recurrent_mode: bool | None = None,
         cell: CTRNNCell | None = None,
         fused: bool = False,
+        centred: bool = False,
         device: torch.device | str | int | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
@@ -276,6 +281,7 @@ class CTRNNModule(TensorDictModuleBase):
         self.out_keys = out_keys
         self._recurrent_mode = default_recurrent_mode
         self.fused = bool(fused)
+        self.centred = bool(centred)
 
     def make_tensordict_primer(self):
         """Makes the :class:`~torchrl.envs.TensorDictPrimer` of the recurrent state.
@@ -357,7 +363,8 @@ class CTRNNModule(TensorDictModuleBase):
             u0 = x.new_zeros(batch + (cell.state_size,)) if u is None else u
             states = cell.scan_states(x.unsqueeze(-2), u0, is_init.unsqueeze(-2)).squeeze(-2)
         act = torch.sigmoid(states)  # Eq. 11
-        tensordict.set(self.out_keys[0], act[..., : cell.output_size])
+        out = act[..., : cell.output_size]
+        tensordict.set(self.out_keys[0], out - 0.5 if self.centred else out)
         if len(self.out_keys) == 3:
             tensordict.set(self.out_keys[1], act[..., cell.output_size :])
         tensordict.set(self.out_keys[-1], states)

@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=100_000, help="environment steps per run (default 100000)")
     p.add_argument("--out", type=Path, default=Path("runs/ppo_pomdp"), help="output folder")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
-                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4")
+                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True")
     for name, kind, text in (
         ("hidden", int, "recurrent units per core"), ("head", int, "units of the actor's and the critic's MLP head"),
         ("num-envs", int, "envs collected in parallel"), ("steps", int, "steps per env and batch"),

@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=96_000, help="environment steps per run (default 96000: 800 trials)")
     p.add_argument("--out", type=Path, default=Path("runs/sac_pomdp"), help="output folder")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
-                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4")
+                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True")
     for name, kind, text in (
         ("hidden", int, "units of each core"), ("head", int, "units of each of the two hidden layers of the heads"),
         ("frames-per-batch", int, "steps collected between rounds of updates"),
