@@ -43,7 +43,7 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Categorical, OneHot
 from torchrl.envs import VecNormV2, gSDENoise
-from torchrl.modules import IndependentNormal, OneHotCategorical, ProbabilisticActor, ValueOperator, set_recurrent_mode
+from torchrl.modules import MLP, IndependentNormal, OneHotCategorical, ProbabilisticActor, ValueOperator, set_recurrent_mode
 from torchrl.modules.models.exploration import gSDEModule
 from torch.distributions import Categorical as CategoricalDist
 from torchrl.objectives import ClipPPOLoss
@@ -204,11 +204,6 @@ def make_env(args, seed: int) -> tuple:
     return env, obs_norm
 
 
-def mlp(n_in: int, n_hidden: int, n_out: int, activation: str = "relu") -> nn.Sequential:
-    """``n_in -> n_hidden (activation) -> n_out``: rl-zoo's ``net_arch=dict(pi=[64], vf=[64])`` and ``activation_fn``."""
-    return nn.Sequential(nn.Linear(n_in, n_hidden), ACTIVATIONS[activation](), nn.Linear(n_hidden, n_out))
-
-
 def make_agent(kind: str, args, env) -> dict:
     """The actor (``"policy"``), what collects (``"collect"``: the actor and the critic's core), the actor's twin for the loss (``"loss_actor"``), the critic, the cores.
 
@@ -224,8 +219,11 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
     actor_core = make_core(kind, obs_size, args.hidden, prefix="actor", ctrnn=args.ctrnn if kind == "ctrnn" else None)
     critic_core = make_core(kind, obs_size, args.hidden, prefix="critic", ctrnn=args.ctrnn if kind == "ctrnn" else None)
     noise = []  # the gSDE noise's primer and redraws
-    latent = TensorDictModule(nn.Sequential(nn.Linear(args.hidden, args.head), ACTIVATIONS[args.activation]()),
-                              ["actor_embed"], ["actor_latent"])
+    # rl-zoo's net_arch=dict(pi=[head], vf=[head]) with its activation_fn: one hidden layer a head; the
+    # actor's is its own module (the latent gSDE's noise reads), the mean a Linear on it.
+    activation = ACTIVATIONS[args.activation]
+    latent = TensorDictModule(MLP(in_features=args.hidden, out_features=args.head, num_cells=[],
+                                  activation_class=activation, activate_last_layer=True), ["actor_embed"], ["actor_latent"])
     if isinstance(spec, Bounded):
         n = spec.shape[-1]
         mean = TensorDictModule(nn.Linear(args.head, n), ["actor_latent"], ["loc"])
@@ -256,7 +254,8 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
         return ProbabilisticActor(TensorDictSequential(*modules), in_keys=dist_keys, spec=spec,
                                   distribution_class=dist, distribution_kwargs=dist_kwargs, return_log_prob=True)
 
-    critic = TensorDictSequential(critic_core, ValueOperator(mlp(args.hidden, args.head, 1, args.activation),
+    critic = TensorDictSequential(critic_core, ValueOperator(MLP(in_features=args.hidden, out_features=1, num_cells=[args.head],
+                                                                activation_class=activation),
                                                             in_keys=["critic_embed"]))
 
     def primers():
