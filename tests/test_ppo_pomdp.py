@@ -8,6 +8,7 @@ import torch
 
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
 from ctrnn_torchrl.envs.pomdp import episode_steps, make_task_env
+from ctrnn_torchrl.modules.cores import core_parameters
 from ctrnn_torchrl.recipes import ppo_pomdp as ppo
 
 torch.set_num_threads(1)
@@ -156,6 +157,22 @@ def test_the_task_tables_ctrnn_tau_and_set_over_it():
     assert len(ppo.parse_args(["--env-id", "CartPole-v1", "--hidden", "16"]).ctrnn["tau"]) == 16
     assert ppo.parse_args(["--env-id", "CartPole-v1", "--set", "tau=3"]).ctrnn["tau"] == 3.0
     assert ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn["tau"] == 2.0
+
+
+def test_mountaincars_ctrnn_has_its_own_units_and_centred_features_unless_the_flags_say_otherwise():
+    # MountainCar's CTRNN: 46 units (the LSTM's parameters at 32) and centred features (docs/ppo_pomdp.md)
+    args = ppo.parse_args(["--env-id", "MountainCarContinuous-v0"])
+    assert (args.hidden, args.ctrnn_hidden, args.ctrnn["centred"]) == (32, 46, True)
+    given = ppo.parse_args(["--env-id", "MountainCarContinuous-v0", "--hidden", "16", "--set", "centred=False"])
+    assert (given.hidden, given.ctrnn_hidden, given.ctrnn["centred"]) == (16, 16, False)
+    env = ppo.make_env(args, 0)[0]
+    cores = {kind: ppo.make_agent(kind, args, env)["cores"] for kind in ("ctrnn", "lstm")}
+    assert cores["ctrnn"][0].cell.output_size == 46 and cores["ctrnn"][0].centred
+    assert cores["lstm"][0].lstm.hidden_size == 32
+    # equal parameters within 3%: the CTRNN's two cores against the LSTM's
+    n = {kind: core_parameters(c) for kind, c in cores.items()}
+    assert abs(n["ctrnn"] - n["lstm"]) / n["lstm"] < 0.03, n
+    env.close()
 
 
 @pytest.mark.parametrize("env_id, extra, layer", [

@@ -64,23 +64,28 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 #: minibatch is cut in (sb3 cuts sequences at batch_size or at an episode start, padding them; here
 #: fixed chunks, each from its stored state, reset inside at an episode start); gsde: steps between noise
 #: draws (sb3's sde_sample_freq; 0: a state-independent std instead); lr/clip_schedule "linear": rl-zoo's lin_;
-#: activation: of the actor's and the critic's hidden layer (rl-zoo's activation_fn, else sb3's default tanh).
+#: activation: of the actor's and the critic's hidden layer (rl-zoo's activation_fn, else sb3's default tanh);
+#: ctrnn: the CTRNN's settings for the task over CTRNN_DEFAULTS (not rl-zoo's: it has no CTRNN), tau_spread
+#: (low, high) for one tau per unit log-evenly between them, hidden for its units (unless --hidden is given).
 TASK_DEFAULTS = {
     "Pendulum-v1": dict(  # PendulumNoVel-v1; lr_schedule "linear", not rl-zoo's constant: on tuning seeds
         # 5-7 the constant rate's final policy dips (docs/ppo_pomdp.md), the linear decay steadies it
         num_envs=4, steps=1024, batch_size=128, seq_len=128, epochs=10, gamma=0.9, lmbda=0.95, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu"),
-    "CartPole-v1": dict(  # CartPoleNoVel-v1; ctrnn_tau: the CTRNN's tau spread log-evenly over 1.5-10 steps, one
+    "CartPole-v1": dict(  # CartPoleNoVel-v1; ctrnn: the CTRNN's tau spread log-evenly over 1.5-10 steps, one
         # per unit (not rl-zoo's: the CTRNN's own), which did better than one tau of 2 on tuning seeds 5-7
         num_envs=8, steps=32, batch_size=256, seq_len=32, epochs=20, gamma=0.98, lmbda=0.8, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="linear", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu",
-        ctrnn_tau=(1.5, 10.0)),
-    "MountainCarContinuous-v0": dict(  # MountainCarContinuousNoVel-v0 (no activation_fn: sb3's tanh)
+        ctrnn=dict(tau_spread=(1.5, 10.0))),
+    "MountainCarContinuous-v0": dict(  # MountainCarContinuousNoVel-v0 (no activation_fn: sb3's tanh); ctrnn: its
+        # features centred (gSDE's noise scales with them: uncentred, 2.5x the LSTM's) and 46 units (the LSTM's
+        # parameters at 32), which left the full-force phase on 5 of 5 tuning seeds 5-9 (uncentred at 32: 2 of 5)
         num_envs=8, steps=1024, batch_size=256, seq_len=256, epochs=10, gamma=0.9999, lmbda=0.9, lr=7.77e-5,
         lr_schedule="constant", clip=0.1, clip_schedule="constant", ent_coef=0.00429, vf_coef=0.19, max_grad_norm=5.0,
-        gsde=8, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=32, head=64, activation="tanh"),
+        gsde=8, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=32, head=64, activation="tanh",
+        ctrnn=dict(centred=True, hidden=46)),
     SWINGUP: dict(  # the paper's task; not in rl-zoo: Pendulum's settings on 16 whole 120-step trials per batch
         num_envs=16, steps=120, batch_size=480, seq_len=120, epochs=10, gamma=0.98, lmbda=0.95, lr=1e-3,
         lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
@@ -114,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                    help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True")
     for name, kind, text in (
-        ("hidden", int, "recurrent units per core"), ("head", int, "units of the actor's and the critic's MLP head"),
+        ("hidden", int, "recurrent units of every core (a task may give the CTRNN its own)"), ("head", int, "units of the actor's and the critic's MLP head"),
         ("num-envs", int, "envs collected in parallel"), ("steps", int, "steps per env and batch"),
         ("batch-size", int, "steps per minibatch"), ("seq-len", int, "chunk length (divides --steps and --batch-size)"),
         ("epochs", int, "passes over each batch"), ("lr", float, "Adam learning rate"),
@@ -160,9 +165,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             args.hide = check_hide(args.task, DEFAULT_HIDE.get(args.task, []) if args.hide is None else args.hide)
         except ValueError as err:
             parser.error(f"--{'hide' if str(err).startswith('hide') else 'env-id'}: {err}")
+    hidden_given = args.hidden is not None
     defaults = TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS)
     for name, value in defaults.items():
-        if name != "ctrnn_tau" and getattr(args, name) is None:
+        if name != "ctrnn" and getattr(args, name) is None:
             setattr(args, name, value)
     for name in ("frames", "hidden", "head", "num_envs", "steps", "batch_size", "seq_len", "epochs", "evals", "eval_episodes"):
         if getattr(args, name) < 1:
@@ -182,8 +188,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.frames < args.num_envs * args.steps:
         parser.error(f"--frames {args.frames} is below one batch (--num-envs x --steps = {args.num_envs * args.steps})")
     try:
-        base = {"tau": tau_spread(args.hidden, *defaults["ctrnn_tau"])} if "ctrnn_tau" in defaults else None
-        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden, base)
+        base = dict(defaults.get("ctrnn", {}))
+        units = base.pop("hidden", args.hidden)
+        args.ctrnn_hidden = args.hidden if hidden_given else units  # --hidden sets every core's units
+        if "tau_spread" in base:
+            base["tau"] = tau_spread(args.ctrnn_hidden, *base.pop("tau_spread"))
+        args.ctrnn = parse_ctrnn_settings(args.set, args.ctrnn_hidden, base)
     except ValueError as err:
         parser.error(f"--set: {err}")
     return args
@@ -216,13 +226,14 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
     """
     obs_size = env.observation_spec_unbatched["observation"].shape[-1]
     spec = env.action_spec_unbatched
-    actor_core = make_core(kind, obs_size, args.hidden, prefix="actor", ctrnn=args.ctrnn if kind == "ctrnn" else None)
-    critic_core = make_core(kind, obs_size, args.hidden, prefix="critic", ctrnn=args.ctrnn if kind == "ctrnn" else None)
+    units = args.ctrnn_hidden if kind == "ctrnn" else args.hidden
+    actor_core = make_core(kind, obs_size, units, prefix="actor", ctrnn=args.ctrnn if kind == "ctrnn" else None)
+    critic_core = make_core(kind, obs_size, units, prefix="critic", ctrnn=args.ctrnn if kind == "ctrnn" else None)
     noise = []  # the gSDE noise's primer and redraws
     # rl-zoo's net_arch=dict(pi=[head], vf=[head]) with its activation_fn: one hidden layer a head; the
     # actor's is its own module (the latent gSDE's noise reads), the mean a Linear on it.
     activation = ACTIVATIONS[args.activation]
-    latent = TensorDictModule(MLP(in_features=args.hidden, out_features=args.head, num_cells=[],
+    latent = TensorDictModule(MLP(in_features=units, out_features=args.head, num_cells=[],
                                   activation_class=activation, activate_last_layer=True), ["actor_embed"], ["actor_latent"])
     if isinstance(spec, Bounded):
         n = spec.shape[-1]
@@ -254,7 +265,7 @@ the cores' primers and, with gSDE, the noise matrix's primer and redraws.
         return ProbabilisticActor(TensorDictSequential(*modules), in_keys=dist_keys, spec=spec,
                                   distribution_class=dist, distribution_kwargs=dist_kwargs, return_log_prob=True)
 
-    critic = TensorDictSequential(critic_core, ValueOperator(MLP(in_features=args.hidden, out_features=1, num_cells=[args.head],
+    critic = TensorDictSequential(critic_core, ValueOperator(MLP(in_features=units, out_features=1, num_cells=[args.head],
                                                                 activation_class=activation),
                                                             in_keys=["critic_embed"]))
 
