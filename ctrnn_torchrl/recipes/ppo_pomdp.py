@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                    help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True")
     for name, kind, text in (
-        ("hidden", int, "recurrent units of every core (a task may give the CTRNN its own)"), ("head", int, "units of the actor's and the critic's MLP head"),
+        ("hidden", int, "recurrent units of every core (a task may give the CTRNN its own)"),
+        ("head", int, "units of the actor's and the critic's MLP head"),
         ("num-envs", int, "envs collected in parallel"), ("steps", int, "steps per env and batch"),
         ("batch-size", int, "steps per minibatch"), ("seq-len", int, "chunk length (divides --steps and --batch-size)"),
         ("epochs", int, "passes over each batch"), ("lr", float, "Adam learning rate"),
