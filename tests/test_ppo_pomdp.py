@@ -258,3 +258,9 @@ def test_collected_steps_carry_the_critics_state(core):
         run = critic_core(batch.select(*critic_core.in_keys).clone())
     out_key = critic_core.out_keys[0]
     torch.testing.assert_close(run[out_key], batch[out_key], atol=1e-5, rtol=1e-4)
+
+
+def test_the_set_help_names_every_ctrnn_setting():
+    from ctrnn_torchrl.modules.cores import CTRNN_DEFAULTS, SET_HELP
+
+    assert all(f"{name}=" in SET_HELP for name in CTRNN_DEFAULTS)

@@ -19,7 +19,7 @@ from torchrl.modules import GRUModule, LSTMModule
 
 from .ctrnn import CTRNNModule
 
-__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "core_parameters", "init_ctrnn", "make_core", "parse_ctrnn_settings", "tau_spread"]
+__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "SET_HELP", "core_parameters", "init_ctrnn", "make_core", "parse_ctrnn_settings", "tau_spread"]
 
 #: The recurrent kinds :func:`make_core` builds.
 CORES = ("ctrnn", "gru", "lstm")
@@ -31,6 +31,8 @@ KINDS = CORES + ("mlp",)
 #: :func:`init_ctrnn` (0: the cell's own init), and whether the features are centred
 #: (``CTRNNModule(centred=True)``: the activations minus 0.5, zero after a reset).
 CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0, "centred": False}
+#: The recipes' ``--set`` help: each of :data:`CTRNN_DEFAULTS` as :func:`parse_ctrnn_settings` reads it.
+SET_HELP = "CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True"
 
 
 def make_core(

@@ -55,7 +55,7 @@ from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_retu
 from ..envs import check_hide, gym_spec
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, DiscountedReturnScaling, gSDEResample, make_task_env
 from ..learners.cli import parse_ints
-from ..modules.cores import CORES, core_parameters, make_core, parse_ctrnn_settings, tau_spread
+from ..modules.cores import CORES, SET_HELP, core_parameters, make_core, parse_ctrnn_settings, tau_spread
 
 __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
 
@@ -117,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=100_000, help="environment steps per run (default 100000)")
     p.add_argument("--out", type=Path, default=Path("runs/ppo_pomdp"), help="output folder")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
-                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True")
+                   help=SET_HELP)
     for name, kind, text in (
         ("hidden", int, "recurrent units of every core (a task may give the CTRNN its own)"),
         ("head", int, "units of the actor's and the critic's MLP head"),

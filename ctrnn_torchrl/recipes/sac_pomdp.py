@@ -54,7 +54,7 @@ from ..envs import check_hide, gym_spec, make_swingup_env
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.agents import QHead, tanh_actor
-from ..modules.cores import KINDS, core_parameters, make_core, parse_ctrnn_settings
+from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_ctrnn_settings
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
 
@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=96_000, help="environment steps per run (default 96000: 800 trials)")
     p.add_argument("--out", type=Path, default=Path("runs/sac_pomdp"), help="output folder")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
-                   help="CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True")
+                   help=SET_HELP)
     for name, kind, text in (
         ("hidden", int, "units of each core"), ("head", int, "units of each of the two hidden layers of the heads"),
         ("frames-per-batch", int, "steps collected between rounds of updates"),
