@@ -168,3 +168,22 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         assert exc.value.code == 2, argv
         assert needle in capsys.readouterr().err, argv
         assert not out.exists()
+
+
+def test_the_target_entropy_is_sb3s_on_the_action_box_unless_given():
+    # sb3 aims at -dim(A) on [-1, 1]; TanhNormal on [-2, 2] scores log 2 nats more for the same squashed Gaussian
+    from torchrl.data import Bounded
+    from torchrl.modules import TanhNormal
+    assert sac.sb3_target_entropy(Bounded(-2.0, 2.0, shape=(1,))) == pytest.approx(-1 + torch.log(torch.tensor(2.0)).item())
+    assert sac.sb3_target_entropy(Bounded(-1.0, 1.0, shape=(3,))) == pytest.approx(-3.0)
+    torch.manual_seed(0)
+    wide, unit = (TanhNormal(torch.zeros(4000, 1), torch.ones(4000, 1), low=-h, high=h) for h in (2.0, 1.0))
+    x = wide.rsample()
+    assert (-wide.log_prob(x)).mean() - (-unit.log_prob(x / 2)).mean() == pytest.approx(torch.log(torch.tensor(2.0)).item(), abs=1e-4)
+    agent, loss, _ = _slices()
+    assert loss.target_entropy.item() == pytest.approx(-1.0)  # SACLoss's "auto": the default the recipe replaces
+
+
+def test_a_run_records_the_target_entropy_it_aimed_at(tmp_path):
+    assert sac.main(["--core", "mlp", "--full-observation", "--out", str(tmp_path), "--target-entropy", "-2.5"] + TINY) == 0
+    assert json.loads((tmp_path / "mlp" / "seed0" / "metrics.json").read_text())["target_entropy"] == -2.5

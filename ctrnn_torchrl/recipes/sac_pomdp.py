@@ -58,7 +58,7 @@ from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_c
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
 
-__all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "train"]
+__all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "sb3_target_entropy", "train"]
 
 #: Settings per task: sb3's SAC defaults (lr 3e-4, two hidden layers of 256 in each head, one update
 #: per collected step, 256 transitions a batch: here 8 slices x 32 steps, the first 8 a burn-in; tau
@@ -104,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("utd", float, "updates per collected step"), ("lr", float, "Adam learning rate (actor, critics, alpha)"),
         ("gamma", float, "discount"), ("tau", float, "target critics' soft-update rate"),
         ("buffer", int, "replay capacity in steps"), ("eval-every", int, "steps between evaluations"),
+        ("target-entropy", float, "the entropy the learnt coefficient aims at, in nats of the action box "
+                                  "(default: sb3's, -dim(A) on the box scaled to [-1, 1])"),
     ):
         p.add_argument(f"--{name}", type=kind, default=None, help=f"{text} (default: the task's)")
     p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
@@ -156,6 +158,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--gamma must lie in [0, 1] and --tau in (0, 1]")
     if args.buffer < args.slices * args.slice_len:
         parser.error(f"--buffer {args.buffer} must hold one batch of --slices x --slice-len steps")
+    if args.target_entropy is not None and not math.isfinite(args.target_entropy):
+        parser.error(f"--target-entropy must be finite, got {args.target_entropy}")
     try:
         args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
     except ValueError as err:
@@ -187,6 +191,24 @@ def make_agent(kind: str, args, env) -> dict:
                               ["state_action_value"])
     return {"policy": policy, "actor_head": head, "qvalue": qvalue, "actor_core": actor_core,
             "critic_core": critic_core, "cores": [actor_core, critic_core], "spec": actor_spec}
+
+
+def sb3_target_entropy(spec: Bounded) -> float:
+    """sb3's SAC target entropy, ``-dim(A)`` on the action box scaled to ``[-1, 1]``, in the nats of ``spec``'s box.
+
+    sb3 squashes its Gaussian into ``[-1, 1]`` and scores the entropy there;
+    TorchRL's :class:`~torchrl.modules.TanhNormal` on ``[low, high]`` scores it on
+    the box, ``sum(log((high - low) / 2))`` nats higher, so SACLoss's ``"auto"``
+    target (``-dim(A)``) asks a ``[-2, 2]`` action for ``log 2`` nats less
+    entropy than sb3 does. This is sb3's target on the box.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> round(sb3_target_entropy(Bounded(-2.0, 2.0, shape=(1,))), 4)  # -1 + log 2
+        -0.3069
+    """
+    half = (spec.space.high - spec.space.low) / 2
+    return float(-half.numel() + half.log().sum())
 
 
 def primers(module) -> list:
@@ -244,12 +266,14 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     swingup = {"full_observation": full, "radians": args.radians} if args.task == SWINGUP else {}
     env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, **swingup)
     agent = make_agent(kind, args, env)
+    target_entropy = sb3_target_entropy(env.action_spec_unbatched) if args.target_entropy is None else args.target_entropy
     actor = agent["policy"]
     for p in primers(actor):
         env.append_transform(p)
     loss_fn = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
                                critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
-                               num_qvalue_nets=2, loss_function="l2", alpha_init=1.0)
+                               num_qvalue_nets=2, loss_function="l2", alpha_init=1.0,
+                               target_entropy=target_entropy)
     loss_fn.make_value_estimator(gamma=args.gamma)
     updater = SoftUpdate(loss_fn, tau=args.tau)
     actor_params = list(loss_fn.actor_network_params.values(True, True)) + list(loss_fn.actor_core.parameters())
@@ -311,6 +335,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     metrics = {
         "core": kind, "seed": seed, "task": args.task, "hidden": args.hide, "frames": frames, "updates": updates,
         "full_observation": bool(args.full_observation), "burn_in": loss_fn.burn_in,
+        "target_entropy": target_entropy,
         "final_eval_return": evals[-1]["return_mean"], "final_eval_std": evals[-1]["return_std"],
         "final_eval_episodes": args.eval_episodes, "evals": evals,
         "steps_per_s": frames / (clock["collect"] + clock["train"]), "wall_s": time.perf_counter() - t_start,
