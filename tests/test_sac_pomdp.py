@@ -7,6 +7,7 @@ from tensordict import TensorDict
 
 from ctrnn_torchrl.analysis.animation import write_swingup_gif
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+from ctrnn_torchrl.data import pad_slices
 from ctrnn_torchrl.modules import load_policy
 from ctrnn_torchrl.envs.pomdp import make_task_env
 from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss
@@ -71,8 +72,9 @@ def _slices(core="gru", burn_in=3, S=4, L=10):
 def test_burn_in_steps_carry_no_gradient_into_the_losses(core):
     torch.manual_seed(1)
     _, loss, batch = _slices(core)
-    obs = batch["observation"].clone().requires_grad_(True)
-    batch["observation"] = obs
+    # the L + 1 observations of each slice (its steps' and the last next one) as one leaf: o_t and next o_t share it
+    obs = torch.cat([batch["observation"], batch["next", "observation"][:, -1:]], 1).requires_grad_(True)
+    batch["observation"], batch["next", "observation"] = obs[:, :-1], obs[:, 1:]
     out = loss(batch)
     total = out["loss_actor"] + out["loss_qvalue"]
     (grad,) = torch.autograd.grad(total, obs)
@@ -136,7 +138,8 @@ def test_sampled_slices_never_cross_a_trial_boundary():
     for batch in collector:
         buffer.extend(batch.reshape(-1))
     collector.shutdown()
-    sample = buffer.sample().reshape(32, 40)
+    sample = sac.sample_slices(buffer, args)
+    assert sample.shape == (32, 40) and sample["collector", "mask"].all()  # trials of 120 steps: no slice cut short
     traj = sample["collector", "traj_ids"]
     assert (traj == traj[:, :1]).all()  # one trajectory per slice
     steps = sample["step_count"].squeeze(-1)
@@ -187,3 +190,62 @@ def test_the_target_entropy_is_sb3s_on_the_action_box_unless_given():
 def test_a_run_records_the_target_entropy_it_aimed_at(tmp_path):
     assert sac.main(["--core", "mlp", "--full-observation", "--out", str(tmp_path), "--target-entropy", "-2.5"] + TINY) == 0
     assert json.loads((tmp_path / "mlp" / "seed0" / "metrics.json").read_text())["target_entropy"] == -2.5
+
+
+def _trials(lengths, terminated_last=True):
+    """Trials of ``lengths`` steps in order, as a collector stores them (observation = trial + step / 1000)."""
+    obs = torch.cat([torch.arange(n).float() / 1000 + i for i, n in enumerate(lengths)]).unsqueeze(-1)
+    ends = torch.zeros(len(obs), 1, dtype=torch.bool)
+    ends[torch.tensor(lengths).cumsum(0) - 1] = True
+    terminated = ends.clone()
+    if not terminated_last:
+        terminated[-1] = False
+    init = torch.zeros_like(ends)
+    init[torch.cat([torch.zeros(1, dtype=torch.long), torch.tensor(lengths).cumsum(0)[:-1]])] = True
+    return TensorDict({"observation": obs, "action": torch.rand(len(obs), 1) * 4 - 2, "is_init": init,
+                       "next": {"observation": obs + 1e-3, "reward": torch.rand(len(obs), 1), "done": ends,
+                                "terminated": terminated, "is_init": torch.zeros_like(ends)}}, [len(obs)])
+
+
+def test_trials_cut_short_are_replayed_whole_and_padded():
+    # an over-rotated trial ends early; strict slices never drew it, so its failure was never in a loss
+    args = sac.parse_args(TINY + ["--core", "ctrnn", "--slices", "64", "--slice-len", "120", "--burn-in", "0", "--buffer", "8000"])
+    buffer = sac.make_buffer(args)
+    buffer.extend(_trials([120, 50, 120, 30]))
+    torch.manual_seed(0)
+    sample = sac.sample_slices(buffer, args)
+    mask, first = sample["collector", "mask"], sample["observation"][:, 0, 0]
+    assert sample.shape == (64, 120) and set(first.tolist()) == {0.0, 1.0, 2.0, 3.0}  # whole trials from step 0
+    lengths = {0.0: 120, 1.0: 50, 2.0: 120, 3.0: 30}
+    assert mask.sum(-1).tolist() == [lengths[f] for f in first.tolist()]
+    short = first == 1.0
+    assert sample["next", "terminated"][short, 49].all() and not sample["observation"][short, 50:].any()  # padding: zeros
+
+
+def test_the_loss_reads_the_real_steps_of_padded_slices_only():
+    _, loss, _ = _slices("ctrnn", burn_in=2, S=3, L=10)
+    flat = torch.cat([_trials([10, 4, 10])[i] for i in [range(0, 10), range(10, 14), range(14, 24)]])
+    batch = pad_slices(flat, 3, 10)
+    assert batch["collector", "mask"].sum(-1).tolist() == [10, 4, 10]
+    other = batch.clone()
+    for key in ("observation", ("next", "observation"), "action", ("next", "reward")):
+        other[key][1, 4:] = torch.randn_like(other[key][1, 4:]) * 9  # what lies in the padding
+    torch.manual_seed(3)
+    a = loss(batch)
+    torch.manual_seed(3)
+    b = loss(other)
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    # the short slice's last real step bootstraps from its own next observation, not from the padding after it
+    cut = batch.clone()
+    cut["next", "terminated"][1, 3] = False  # as if truncated: its next observation counts
+    other = cut.clone()
+    other["next", "observation"][1, 3] += 1.0
+    torch.manual_seed(3)
+    c = loss(cut)["loss_qvalue"]
+    torch.manual_seed(3)
+    assert not torch.equal(loss(other)["loss_qvalue"], c)
+    with pytest.raises(ValueError, match="no real step"):
+        loss(batch[1:2].clone().set(("collector", "mask"), torch.zeros(1, 10, dtype=torch.bool)))
+    with pytest.raises(ValueError, match="expected 2 slices"):
+        pad_slices(flat, 2, 10)

@@ -19,6 +19,8 @@ from tensordict.nn import TensorDictModuleBase, TensorDictParams
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import SACLoss
 
+from ..data.slices import MASK_KEY
+
 __all__ = ["RecurrentSACLoss", "scan_core", "state_keys"]
 
 
@@ -68,7 +70,9 @@ class RecurrentSACLoss(SACLoss):
     :class:`~torchrl.data.SliceSampler` batch reshaped), runs the cores over
     each slice from the zero state (the first ``burn_in`` steps without
     gradient), writes the features of every step and of its next step, and
-    returns SACLoss's losses over the steps after the burn-in. The critic
+    returns SACLoss's losses over the steps after the burn-in (and, where the
+    batch has ``("collector", "mask")``, as :func:`~ctrnn_torchrl.data.pad_slices`
+    writes it for slices cut short by a termination, over its real steps). The critic
     core's target copy (``target_critic_core_params``) gives the next features
     of the target, and the actor loss sees the critic's features detached, so
     the critic core learns from the Q loss alone.
@@ -130,9 +134,10 @@ class RecurrentSACLoss(SACLoss):
 
     def _sequence(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The ``L + 1`` observations of each slice, from the zero state at its first step."""
+        # o_0 and then each step's next observation: o_{t+1} of the last real step of a padded slice too
         nxt = tensordict.get("next")
-        obs = torch.cat([tensordict.get("observation"), nxt.get("observation")[:, -1:]], 1)
-        is_init = torch.cat([tensordict.get("is_init"), nxt.get("is_init")[:, -1:]], 1).clone()
+        obs = torch.cat([tensordict.get("observation")[:, :1], nxt.get("observation")], 1)
+        is_init = torch.cat([tensordict.get("is_init")[:, :1], nxt.get("is_init")], 1).clone()
         is_init[:, 0] = True
         seq = TensorDict({"observation": obs, "is_init": is_init}, batch_size=obs.shape[:2])
         for core in (self.actor_core, self.critic_core):
@@ -160,6 +165,11 @@ class RecurrentSACLoss(SACLoss):
         td.set(q_key, critic[:, :-1])
         td.set(("next", q_key), target[:, 1:])
         self._q_key = q_key
+        if MASK_KEY in td.keys(True):  # padded slices (data.pad_slices): the losses of the real steps only
+            mask = td.get(MASK_KEY)
+            if not mask.any():
+                raise ValueError(f"RecurrentSACLoss: no real step after the burn-in of {b} in this batch ({MASK_KEY}).")
+            td = td.exclude(MASK_KEY)[mask]
         return super().forward(td)
 
     def actor_loss(self, tensordict: TensorDictBase):

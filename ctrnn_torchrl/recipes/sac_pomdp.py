@@ -3,7 +3,8 @@
 The actor and each of the twin critics have a core of their own; the replay
 buffer holds the collected steps in order and a :class:`~torchrl.data.SliceSampler`
 draws ``--slices`` slices of ``--slice-len`` steps that never cross an episode's
-end::
+end (an episode shorter than that, cut short by a termination, whole and padded,
+its padding out of the losses)::
 
     env (one task, entries hidden) + the actor core's primer -> Collector (--frames-per-batch)
     -> TensorDictReplayBuffer(LazyTensorStorage, SliceSampler(slice_len))
@@ -11,8 +12,7 @@ end::
        (twin Q, target critics by SoftUpdate, learnt entropy coefficient) on steps >= --burn-in
 
 Every core of every network starts each slice from the zero state: the
-sampler marks its first step ``"is_init"`` (and the recipe the first step of
-its ``"next"`` half), and the first ``--burn-in`` steps only warm the state —
+sampler marks its first step ``"is_init"``, and the first ``--burn-in`` steps only warm the state —
 their loss terms are masked out (an MLP has no state to warm: all its steps
 count). Stored states are not used: the critics never act, so they have none,
 and the actor's are those of an older policy. The swing-up's observation is in
@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
@@ -50,6 +51,7 @@ from torchrl.record.loggers import CSVLogger
 from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
+from ..data import pad_slices
 from ..envs import check_hide, gym_spec, make_swingup_env
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
 from ..learners.cli import parse_ints
@@ -224,12 +226,19 @@ def make_buffer(args) -> TensorDictReplayBuffer:
     """The replay of the collected steps in order; a sample is ``--slices`` slices of ``--slice-len`` steps within a trial.
 
     The :class:`~torchrl.data.SliceSampler` finds the trials by their ends
-    (``("next", "done")``), draws only slices that fit in one (``strict_length``)
-    and marks each slice's first step ``"is_init"``.
+    (``("next", "done")``), draws slices within one and marks each slice's first
+    step ``"is_init"``; a trial shorter than ``--slice-len`` (cut short by a
+    termination: the swing-up's over-rotation) is drawn whole
+    (``strict_length=False``), and :func:`sample_slices` pads it.
     """
-    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=True)
+    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=False)
     return TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer), sampler=sampler,
                                   batch_size=args.slices * args.slice_len)
+
+
+def sample_slices(buffer: TensorDictReplayBuffer, args) -> TensorDictBase:
+    """A batch ``[--slices, --slice-len]`` of slices from ``buffer``, short ones padded, ``("collector", "mask")`` on the real steps."""
+    return pad_slices(buffer.sample(), args.slices, args.slice_len)
 
 
 def update(loss_fn, optims, updater, batch) -> dict:
@@ -302,8 +311,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         if frames >= args.init_random_frames and len(buffer) >= args.slices * args.slice_len:
             debt += args.utd * batch.numel()
             while debt >= 1:
-                sample = buffer.sample().reshape(args.slices, args.slice_len)
-                stats.append(update(loss_fn, optims, updater, sample))
+                stats.append(update(loss_fn, optims, updater, sample_slices(buffer, args)))
                 debt -= 1
                 updates += 1
         t1 = time.perf_counter()
