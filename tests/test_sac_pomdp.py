@@ -249,3 +249,17 @@ def test_the_loss_reads_the_real_steps_of_padded_slices_only():
         loss(batch[1:2].clone().set(("collector", "mask"), torch.zeros(1, 10, dtype=torch.bool)))
     with pytest.raises(ValueError, match="expected 2 slices"):
         pad_slices(flat, 2, 10)
+
+
+def test_the_heads_can_read_the_observation_beside_the_memory(tmp_path):
+    args = sac.parse_args(["--env", "swingup", "--core", "ctrnn", "--hidden", "8", "--head", "16", "--obs-to-heads"])
+    agent = sac.make_agent("ctrnn", args, make_task_env("swingup", 1, seed=0))
+    assert "observation" in agent["actor_head"].in_keys and agent["qvalue"].in_keys == ["q_embed", "observation", "action"]
+    assert agent["qvalue"].module.net[0].in_features == 8 + 1 + 1 and agent["spec"]["obs_to_heads"] is True
+    assert not sac.parse_args(["--env", "swingup"]).obs_to_heads  # the task's default: the features alone
+    assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--obs-to-heads"] + TINY) == 0
+    m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
+    assert m["settings"]["obs_to_heads"] is True
+    policy = load_policy(tmp_path / "ctrnn" / "seed0" / "policy.pt")  # rebuilt with the skip from its spec
+    ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
+    assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)

@@ -67,16 +67,19 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "sb3_target_en
 #: 0.005, gamma 0.99), the recurrent cores of 64 units. frames_per_batch: steps collected between rounds
 #: of updates (the swing-up: one 6 s trial); utd: updates per collected step. radians (the swing-up's
 #: observation in rad and rad/s, centred, not the paper's [0, 1]): on [0, 1] neither sb3's SAC nor this
-#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did.
+#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did. obs_to_heads: the heads
+#: read the current observation beside the core's features (pomdp-baselines' recurrent SAC; sb3 has none).
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
-                  radians=True),
+                  radians=True, obs_to_heads=False),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
+                        obs_to_heads=False),
 }
 GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000)
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000,
+                        obs_to_heads=False)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -113,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
                    help="the swing-up's observation in rad (and rad/s), centred; --no-radians: the paper's [0, 1] "
                         "(default: the task's)")
+    p.add_argument("--obs-to-heads", action=argparse.BooleanOptionalAction, default=None,
+                   help="the heads read the current observation beside the core's features, as pomdp-baselines' "
+                        "recurrent SAC (default: the task's)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
@@ -147,7 +153,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    args.radians = bool(args.radians)
+    args.radians, args.obs_to_heads = bool(args.radians), bool(args.obs_to_heads)
     for name in ("frames", "hidden", "head", "frames_per_batch", "slices", "slice_len", "buffer", "eval_every",
                  "eval_episodes"):
         if getattr(args, name) < 1:
@@ -185,12 +191,15 @@ def make_agent(kind: str, args, env) -> dict:
         raise ValueError(f"{args.task}: SAC here needs a box action, got {spec}")
     ctrnn = args.ctrnn if kind == "ctrnn" else None
     actor_spec = {"kind": kind, "obs_size": obs_size, "hidden": args.hidden, "head": args.head,
-                  "low": spec.space.low.tolist(), "high": spec.space.high.tolist(), "ctrnn": ctrnn}
+                  "low": spec.space.low.tolist(), "high": spec.space.high.tolist(), "ctrnn": ctrnn,
+                  "obs_to_heads": args.obs_to_heads}
     actor_core = make_core(kind, obs_size, args.hidden, prefix="actor", ctrnn=ctrnn)
     critic_core = make_core(kind, obs_size, args.hidden, prefix="q", ctrnn=ctrnn)
-    policy, head = tanh_actor(actor_core, args.hidden, args.head, spec.space.low, spec.space.high)
-    qvalue = TensorDictModule(QHead(args.hidden, spec.shape[-1], args.head), ["q_embed", "action"],
-                              ["state_action_value"])
+    skip = {"skip_key": "observation", "skip_size": obs_size} if args.obs_to_heads else {}
+    policy, head = tanh_actor(actor_core, args.hidden, args.head, spec.space.low, spec.space.high, **skip)
+    q_in = ["q_embed", "observation", "action"] if args.obs_to_heads else ["q_embed", "action"]
+    qvalue = TensorDictModule(QHead(args.hidden + (obs_size if args.obs_to_heads else 0), spec.shape[-1], args.head),
+                              q_in, ["state_action_value"])
     return {"policy": policy, "actor_head": head, "qvalue": qvalue, "actor_core": actor_core,
             "critic_core": critic_core, "cores": [actor_core, critic_core], "spec": actor_spec}
 
