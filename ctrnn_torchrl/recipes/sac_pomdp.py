@@ -109,10 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("utd", float, "updates per collected step"), ("lr", float, "Adam learning rate (actor, critics, alpha)"),
         ("gamma", float, "discount"), ("tau", float, "target critics' soft-update rate"),
         ("buffer", int, "replay capacity in steps"), ("eval-every", int, "steps between evaluations"),
-        ("target-entropy", float, "the entropy the learnt coefficient aims at, in nats of the action box "
-                                  "(default: sb3's, -dim(A) on the box scaled to [-1, 1])"),
     ):
         p.add_argument(f"--{name}", type=kind, default=None, help=f"{text} (default: the task's)")
+    p.add_argument("--target-entropy", type=float, default=None,
+                   help="the entropy the learnt coefficient aims at, in nats of the action box "
+                        "(default: sb3's, -dim(A) on the box scaled to [-1, 1])")
     p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
                    help="the swing-up's observation in rad (and rad/s), centred; --no-radians: the paper's [0, 1] "
                         "(default: the task's)")
