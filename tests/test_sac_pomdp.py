@@ -263,3 +263,17 @@ def test_the_heads_can_read_the_observation_beside_the_memory(tmp_path):
     policy = load_policy(tmp_path / "ctrnn" / "seed0" / "policy.pt")  # rebuilt with the skip from its spec
     ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
     assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)
+
+
+def test_the_update_benchmark_prices_each_configuration(capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sac_update.py"
+    spec = importlib.util.spec_from_file_location("sac_update", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--configs", "ctrnn:16", "mlp:16", "--updates", "1", "--utd", "1", "0.5",
+                       "--extra", "--hidden", "8", "--slices", "2", "--slice-len", "12", "--burn-in", "3"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ctrnn:16") or line.startswith("| mlp:16")]
+    assert len(rows) == 2 and rows[0].endswith("| 1.00 |")

@@ -1,0 +1,89 @@
+"""Where recurrent SAC's time goes: one update and one collected step, per core and head size, on one thread.
+
+Builds the recipe's agent and loss (``recipes/sac_pomdp.py``: ``make_agent``,
+``make_buffer``, ``sample_slices``, ``update``) on the swing-up, fills the replay
+with random trials, then times ``--updates`` updates (sampling included) and a
+trial of collection per configuration, and prints each one's milliseconds, the
+steps per second it gives at ``--utd`` updates per step, and its ratio to the
+first configuration, measured in the same run::
+
+    python benchmarks/sac_update.py                       # ctrnn, gru, lstm, mlp at the recipe's 256-unit heads
+    python benchmarks/sac_update.py --configs ctrnn:256 ctrnn:128 ctrnn:64 --utd 1 0.5
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.objectives import SoftUpdate  # noqa: E402
+
+from ctrnn_torchrl.envs.pomdp import make_task_env  # noqa: E402
+from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss  # noqa: E402
+from ctrnn_torchrl.recipes import sac_pomdp as sac  # noqa: E402
+
+
+def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
+    """Milliseconds per update (sampling included) and per collected step of one configuration."""
+    argv = ["--env", "swingup", "--core", kind, "--head", str(head)] + (["--full-observation"] if kind == "mlp" else []) + extra
+    args = sac.parse_args(argv)
+    torch.manual_seed(0)
+    env = make_task_env(args.task, 1, seed=0, full_observation=args.full_observation, radians=args.radians)
+    agent = sac.make_agent(kind, args, env)
+    for p in sac.primers(agent["policy"]):
+        env.append_transform(p)
+    loss = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
+                            critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
+                            num_qvalue_nets=2, loss_function="l2", alpha_init=1.0)
+    loss.make_value_estimator(gamma=args.gamma)
+    updater = SoftUpdate(loss, tau=args.tau)
+    optims = [torch.optim.Adam(loss.parameters(), lr=args.lr)]
+    buffer = sac.make_buffer(args)
+    collector = Collector(env, agent["policy"], frames_per_batch=120, total_frames=1200)
+    t0, steps = time.perf_counter(), 0
+    for i, batch in enumerate(collector):
+        if i == 1:  # the first trial builds the collector: time the other nine
+            t0, steps = time.perf_counter(), 0
+        buffer.extend(batch.reshape(-1))
+        steps += batch.numel()
+    collect_ms = 1e3 * (time.perf_counter() - t0) / steps
+    collector.shutdown()
+    for _ in range(3):  # warm-up
+        sac.update(loss, optims, updater, sac.sample_slices(buffer, args))
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        sac.update(loss, optims, updater, sac.sample_slices(buffer, args))
+    return {"update_ms": 1e3 * (time.perf_counter() - t0) / updates, "collect_ms": collect_ms}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--configs", nargs="+", default=["ctrnn:256", "gru:256", "lstm:256", "mlp:256"],
+                   help="CORE:HEAD_UNITS each (default: the four kinds at the recipe's 256)")
+    p.add_argument("--updates", type=int, default=30, help="timed updates per configuration (default 30)")
+    p.add_argument("--utd", type=float, nargs="+", default=[1.0], help="updates per step to price (default 1)")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more sac_pomdp flags, e.g. --slices 2 --slice-len 120")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for config in args.configs:
+        kind, _, head = config.partition(":")
+        rows.append((config, measure(kind, int(head or 256), args.updates, args.extra)))
+    base = rows[0][1]["update_ms"]
+    print("| config | update ms | collect ms/step | " + " | ".join(f"steps/s at utd {u:g}" for u in args.utd)
+          + f" | update time / {rows[0][0]}'s |")
+    print("|---|---|---|" + "---|" * len(args.utd) + "---|")
+    for config, m in rows:
+        rates = " | ".join(f"{1e3 / (u * m['update_ms'] + m['collect_ms']):.0f}" for u in args.utd)
+        print(f"| {config} | {m['update_ms']:.1f} | {m['collect_ms']:.2f} | {rates} | {m['update_ms'] / base:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
