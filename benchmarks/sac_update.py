@@ -1,7 +1,7 @@
 """Where recurrent SAC's time goes: one update and one collected step, per core and head size, on one thread.
 
 Builds the recipe's agent and loss (``recipes/sac_pomdp.py``: ``make_agent``,
-``make_buffer``, ``sample_slices``, ``update``) on the swing-up, fills the replay
+``make_loss``, ``make_buffer``, ``sample_slices``, ``update``) on the swing-up, fills the replay
 with random trials, then times ``--updates`` updates (sampling included) and a
 trial of collection per configuration, and prints each one's milliseconds, the
 steps per second it gives at ``--utd`` updates per step, and its ratio to the
@@ -22,10 +22,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl.collectors import Collector  # noqa: E402
-from torchrl.objectives import SoftUpdate  # noqa: E402
 
 from ctrnn_torchrl.envs.pomdp import make_task_env  # noqa: E402
-from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss  # noqa: E402
 from ctrnn_torchrl.recipes import sac_pomdp as sac  # noqa: E402
 
 
@@ -38,12 +36,8 @@ def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
     agent = sac.make_agent(kind, args, env)
     for p in sac.primers(agent["policy"]):
         env.append_transform(p)
-    loss = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
-                            critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
-                            num_qvalue_nets=2, loss_function="l2", alpha_init=1.0)
-    loss.make_value_estimator(gamma=args.gamma)
-    updater = SoftUpdate(loss, tau=args.tau)
-    optims = [torch.optim.Adam(loss.parameters(), lr=args.lr)]
+    parts = sac.make_loss(kind, args, agent, env.action_spec_unbatched)  # the recipe's loss, targets and optimizers
+    loss, updater, optims = parts["loss"], parts["updater"], parts["optims"]
     buffer = sac.make_buffer(args)
     collector = Collector(env, agent["policy"], frames_per_batch=120, total_frames=1200)
     t0, steps = time.perf_counter(), 0

@@ -42,6 +42,8 @@ def pad_slices(sample: TensorDictBase, num_slices: int, slice_len: int) -> Tenso
     if (lengths > slice_len).any():
         raise ValueError(f"pad_slices: a slice is longer than slice_len={slice_len}: lengths {lengths.tolist()}.")
     mask = torch.arange(slice_len) < lengths.unsqueeze(-1)  # [S, L]
+    if mask.all():  # no slice cut short (the usual batch): the sample is the batch, nothing to pad
+        return sample.reshape(num_slices, slice_len).set(MASK_KEY, mask)
     index = torch.where(mask, starts.unsqueeze(-1) + torch.arange(slice_len), 0)
     out = sample[index.reshape(-1)].reshape(num_slices, slice_len)
 

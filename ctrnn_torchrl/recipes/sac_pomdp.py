@@ -60,26 +60,23 @@ from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_c
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
 
-__all__ = ["TASK_DEFAULTS", "build_parser", "main", "parse_args", "sb3_target_entropy", "train"]
+__all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "sb3_target_entropy", "train"]
 
 #: Settings per task: sb3's SAC defaults (lr 3e-4, two hidden layers of 256 in each head, one update
 #: per collected step, 256 transitions a batch: here 8 slices x 32 steps, the first 8 a burn-in; tau
 #: 0.005, gamma 0.99), the recurrent cores of 64 units. frames_per_batch: steps collected between rounds
 #: of updates (the swing-up: one 6 s trial); utd: updates per collected step. radians (the swing-up's
 #: observation in rad and rad/s, centred, not the paper's [0, 1]): on [0, 1] neither sb3's SAC nor this
-#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did. obs_to_heads: the heads
-#: read the current observation beside the core's features (pomdp-baselines' recurrent SAC; sb3 has none).
+#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did.
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
-                  radians=True, obs_to_heads=False),
+                  radians=True),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
-                        obs_to_heads=False),
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
 }
 GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000,
-                        obs_to_heads=False)
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -117,9 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
                    help="the swing-up's observation in rad (and rad/s), centred; --no-radians: the paper's [0, 1] "
                         "(default: the task's)")
-    p.add_argument("--obs-to-heads", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--obs-to-heads", action=argparse.BooleanOptionalAction, default=False,
                    help="the heads read the current observation beside the core's features, as pomdp-baselines' "
-                        "recurrent SAC (default: the task's)")
+                        "recurrent SAC (default: off)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
@@ -154,7 +151,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    args.radians, args.obs_to_heads = bool(args.radians), bool(args.obs_to_heads)
+    args.radians = bool(args.radians)
     for name in ("frames", "hidden", "head", "frames_per_batch", "slices", "slice_len", "buffer", "eval_every",
                  "eval_episodes"):
         if getattr(args, name) < 1:
@@ -203,6 +200,23 @@ def make_agent(kind: str, args, env) -> dict:
                               q_in, ["state_action_value"])
     return {"policy": policy, "actor_head": head, "qvalue": qvalue, "actor_core": actor_core,
             "critic_core": critic_core, "cores": [actor_core, critic_core], "spec": actor_spec}
+
+
+def make_loss(kind: str, args, agent: dict, action_spec: Bounded) -> dict:
+    """The recipe's SAC on ``agent``: ``"loss"`` (:class:`RecurrentSACLoss`, twin Q, TD(0) at ``--gamma``),
+    ``"updater"`` (the targets' :class:`~torchrl.objectives.SoftUpdate`), ``"optims"`` (Adam for the actor,
+    the critics, alpha), ``"params"`` (the trained ones) and ``"target_entropy"`` (``--target-entropy``, else sb3's)."""
+    target_entropy = sb3_target_entropy(action_spec) if args.target_entropy is None else args.target_entropy
+    loss = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
+                            critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
+                            num_qvalue_nets=2, loss_function="l2", alpha_init=1.0, target_entropy=target_entropy)
+    loss.make_value_estimator(gamma=args.gamma)
+    actor_params = list(loss.actor_network_params.values(True, True)) + list(loss.actor_core.parameters())
+    critic_params = list(loss.qvalue_network_params.values(True, True)) + list(loss.critic_core_params.values(True, True))
+    optims = [torch.optim.Adam(actor_params, lr=args.lr), torch.optim.Adam(critic_params, lr=args.lr),
+              torch.optim.Adam([loss.log_alpha], lr=args.lr)]
+    return {"loss": loss, "updater": SoftUpdate(loss, tau=args.tau), "optims": optims,
+            "params": actor_params + critic_params, "target_entropy": target_entropy}
 
 
 def sb3_target_entropy(spec: Bounded) -> float:
@@ -285,20 +299,11 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     swingup = {"full_observation": full, "radians": args.radians} if args.task == SWINGUP else {}
     env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, **swingup)
     agent = make_agent(kind, args, env)
-    target_entropy = sb3_target_entropy(env.action_spec_unbatched) if args.target_entropy is None else args.target_entropy
     actor = agent["policy"]
     for p in primers(actor):
         env.append_transform(p)
-    loss_fn = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
-                               critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
-                               num_qvalue_nets=2, loss_function="l2", alpha_init=1.0,
-                               target_entropy=target_entropy)
-    loss_fn.make_value_estimator(gamma=args.gamma)
-    updater = SoftUpdate(loss_fn, tau=args.tau)
-    actor_params = list(loss_fn.actor_network_params.values(True, True)) + list(loss_fn.actor_core.parameters())
-    critic_params = list(loss_fn.qvalue_network_params.values(True, True)) + list(loss_fn.critic_core_params.values(True, True))
-    optims = [torch.optim.Adam(actor_params, lr=args.lr), torch.optim.Adam(critic_params, lr=args.lr),
-              torch.optim.Adam([loss_fn.log_alpha], lr=args.lr)]
+    sac = make_loss(kind, args, agent, env.action_spec_unbatched)
+    loss_fn, updater, optims, target_entropy = sac["loss"], sac["updater"], sac["optims"], sac["target_entropy"]
     buffer = make_buffer(args)
     batches = -(-args.frames // args.frames_per_batch)
     collector = Collector(env, actor, frames_per_batch=args.frames_per_batch,
@@ -360,7 +365,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         "collect_s": clock["collect"], "train_s": clock["train"], "eval_s": clock["eval"],
         "s_per_1k_steps": 1000 * (clock["collect"] + clock["train"]) / frames,
         "core_parameters": core_parameters(agent["cores"]),
-        "parameters": sum(p.numel() for p in actor_params + critic_params),
+        "parameters": sum(p.numel() for p in sac["params"]),
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
                      if k not in ("core", "seeds", "out", "set", "report")},
     }
