@@ -27,12 +27,19 @@ SLOW_TESTS = {
     "test_package.py": {"test_the_wheel_holds_the_recipes_and_the_shipped_controller_and_installs_them"},
 }
 
+#: Docstring examples of what needs torchrl >= 0.15 (skipped on 0.14, where the code raises ImportError naming it).
+NEEDS_TORCHRL_015 = {"ctrnn_torchrl.envs.transforms.last_action_transforms"}
+
 
 def pytest_collection_modifyitems(items):
+    from ctrnn_torchrl.envs.transforms import LastAction
+
     for item in items:
         name = item.path.name
         if name in SLOW_FILES or getattr(item, "originalname", item.name) in SLOW_TESTS.get(name, ()):
             item.add_marker(pytest.mark.slow)
+        if LastAction is None and item.name in NEEDS_TORCHRL_015:
+            item.add_marker(pytest.mark.skip(reason="needs torchrl >= 0.15 (LastAction)"))
 
 
 @pytest.fixture(params=["native", pytest.param("torch", marks=pytest.mark.torch_paths)])

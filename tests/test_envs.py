@@ -402,3 +402,32 @@ def test_discounted_return_scaling_follows_the_running_return_by_hand():
     before = frozen.var.clone()
     frozen._step(TensorDict({}, [2]), TensorDict({"reward": torch.ones(2, 1), "done": torch.zeros(2, 1, dtype=torch.bool)}, [2]))
     assert torch.equal(frozen.var, before)
+
+
+@pytest.mark.parametrize("task, hide", [("swingup", []), ("Pendulum-v1", [2])])
+def test_the_last_action_is_appended_to_the_observation_and_zero_after_a_reset(task, hide):
+    from ctrnn_torchrl.envs.pomdp import episode_steps, make_task_env
+    from ctrnn_torchrl.envs.transforms import LastAction
+
+    if LastAction is None:
+        with pytest.raises(ImportError, match=r"torchrl >= 0.15.*LastAction"):
+            make_task_env(task, 2, hide=hide, seed=0, last_action=True)
+        return
+    plain = make_task_env(task, 2, hide=hide, seed=0)
+    env = make_task_env(task, 2, hide=hide, seed=0, last_action=True)
+    check_env_specs(env)
+    n = plain.observation_spec["observation"].shape[-1]
+    assert env.observation_spec["observation"].shape[-1] == n + 1
+    steps = episode_steps(task)
+    roll = env.rollout(steps + 3, break_when_any_done=False)
+    obs, nxt, act = roll["observation"], roll["next", "observation"], roll["action"]
+    assert (nxt[..., n:] == act).all()  # the action just taken, beside the task's own entries
+    init = roll["is_init"].squeeze(-1)
+    assert init[:, 0].all() and init[:, steps].all()  # the start and the reset after the time limit
+    assert (obs[init][..., n:] == 0).all() and (obs[~init][..., n:] != 0).all()
+    torch.manual_seed(0)
+    again = plain.rollout(5)  # the task's own entries unchanged by the transforms
+    plain_obs = again["observation"]
+    torch.manual_seed(0)
+    assert torch.equal(make_task_env(task, 2, hide=hide, seed=0, last_action=True).rollout(5)["observation"][..., :n],
+                       plain_obs)

@@ -277,3 +277,24 @@ def test_the_update_benchmark_prices_each_configuration(capsys):
                        "--extra", "--hidden", "8", "--slices", "2", "--slice-len", "12", "--burn-in", "3"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ctrnn:16") or line.startswith("| mlp:16")]
     assert len(rows) == 2 and rows[0].endswith("| 1.00 |")
+
+
+def test_the_cores_can_read_the_last_action_and_the_policy_file_keeps_it(tmp_path):
+    from ctrnn_torchrl.envs.transforms import LastAction
+
+    if LastAction is None:
+        with pytest.raises(SystemExit) as err:
+            sac.parse_args(["--env", "swingup", "--last-action"])
+        assert err.value.code == 2
+        return
+    assert not sac.parse_args(["--env", "swingup"]).last_action  # off unless asked
+    assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--last-action"] + TINY) == 0
+    m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
+    assert m["settings"]["last_action"] is True
+    policy = load_policy(tmp_path / "ctrnn" / "seed0" / "policy.pt")
+    assert policy.metadata["config"]["last_action"] is True and policy[0].in_keys[0] == "observation"
+    assert policy.metadata["config"] == {"full_observation": False, "radians": True, "last_action": True}
+    ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
+    assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)
+    scores = write_swingup_gif(policy, tmp_path / "play.gif", seconds=6)  # play's env adds the last action too
+    assert (tmp_path / "play.gif").exists() and scores["return"] == pytest.approx(ev["returns"][0], abs=1e-4)

@@ -61,7 +61,8 @@ def summarize_returns(frames: int, returns: list[float]) -> dict:
 
 
 def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transforms=(),
-                    episodes: int = EVAL_EPISODES, full_observation: bool = False, radians: bool = False) -> dict:
+                    episodes: int = EVAL_EPISODES, full_observation: bool = False, radians: bool = False,
+                    last_action: bool = False) -> dict:
     """The protocol on ``task``: ``episodes`` noise-free episodes of ``policy``, episode ``j`` from ``reset(seed=EVAL_SEED + j)``.
 
     The env is :func:`~ctrnn_torchrl.envs.pomdp.make_task_env` (``hide`` removed),
@@ -70,10 +71,12 @@ def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transfo
     at the reset). A Gymnasium task's episode ``j`` starts where
     ``gymnasium.make(task).reset(seed=EVAL_SEED + j)`` starts (a peer outside
     TorchRL can start there too); the swing-up starts from rest (``full_observation``:
-    with the speed observed; ``radians``: in rad, centred). Returns
+    with the speed observed; ``radians``: in rad, centred; ``last_action``: the
+    previous action appended to the observation, on either task). Returns
     :func:`evaluate_episodes`' dict.
     """
-    env = make_task_env(task, episodes, hide=hide, full_observation=full_observation, radians=radians)
+    env = make_task_env(task, episodes, hide=hide, full_observation=full_observation, radians=radians,
+                        last_action=last_action)
     for t in list(transforms) + list(primers):
         env.append_transform(t)
     seeds = None if task == SWINGUP else {"seed": [EVAL_SEED + j for j in range(episodes)]}

@@ -19,7 +19,7 @@ from torchrl.envs import (
 )
 
 from .. import _native
-from .transforms import AngleOnlyObservation
+from .transforms import AngleOnlyObservation, last_action_transforms
 
 __all__ = ["SwingUpPendulumEnv", "make_swingup_env"]
 
@@ -328,11 +328,12 @@ def swingup_env_kwargs(config) -> dict:
 
     Examples:
         >>> swingup_env_kwargs({"angle_mapping": "wrapped", "full_observation": False})
-        {'full_observation': False, 'mapping': 'wrapped', 'integrator': 'rk4', 'radians': False}
+        {'full_observation': False, 'mapping': 'wrapped', 'integrator': 'rk4', 'radians': False, 'last_action': False}
     """
     get = config.get if isinstance(config, dict) else lambda name, default: getattr(config, name, default)
     return {"full_observation": bool(get("full_observation", False)), "mapping": get("angle_mapping", "linear"),
-            "integrator": get("integrator", "rk4"), "radians": bool(get("radians", False))}
+            "integrator": get("integrator", "rk4"), "radians": bool(get("radians", False)),
+            "last_action": bool(get("last_action", False))}
 
 
 def make_swingup_env(
@@ -342,6 +343,7 @@ def make_swingup_env(
     max_steps: int = 120,
     mapping: str | Callable[[torch.Tensor], torch.Tensor] = "linear",
     radians: bool = False,
+    last_action: bool = False,
     **env_kwargs,
 ) -> TransformedEnv:
     """The pendulum as the paper uses it: 6 s trials that observe only the angle.
@@ -371,6 +373,9 @@ def make_swingup_env(
             so the angle itself; ``wrapped``: ``[-pi, pi]``), the speed to rad/s. For
             learners whose inputs want unit scale (an MLP, a GRU); the paper's
             sigmoid network reads ``[0, 1]`` (the default).
+        last_action: the previous torque appended to the observation (zero at
+            a reset; :func:`~ctrnn_torchrl.envs.transforms.last_action_transforms`,
+            torchrl >= 0.15): the agent's own efference copy, no part of the hidden state.
         **env_kwargs: passed to :class:`SwingUpPendulumEnv` (``mass``,
             ``integrator``, ...).
 
@@ -393,4 +398,6 @@ def make_swingup_env(
         scale = [1.0 / ANGLE_SPANS[mapping]] + ([VELOCITY_SCALE] if full_observation else [])
         transforms.append(ObservationNorm(loc=torch.full((len(scale),), 0.5), scale=torch.tensor(scale),
                                           in_keys=["observation"], standard_normal=True))
+    if last_action:
+        transforms += last_action_transforms()
     return TransformedEnv(env, Compose(*transforms, InitTracker(), RewardSum()))

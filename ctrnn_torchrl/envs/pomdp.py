@@ -18,6 +18,7 @@ from torchrl.envs import RewardSum, Transform, TransformedEnv
 
 from .gym import gym_spec, make_gym_env
 from .pendulum import make_swingup_env
+from .transforms import last_action_transforms
 
 __all__ = ["DEFAULT_HIDE", "SWINGUP", "DiscountedReturnScaling", "episode_steps", "gSDEResample", "make_task_env"]
 
@@ -36,7 +37,7 @@ def episode_steps(task: str) -> int:
 
 
 def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: int | None = None,
-                  full_observation: bool = False, radians: bool = False) -> TransformedEnv:
+                  full_observation: bool = False, radians: bool = False, last_action: bool = False) -> TransformedEnv:
     """``num_envs`` copies of ``task`` as one env of batch ``(num_envs,)``, env ``k`` seeded ``seed + k``.
 
     ``task`` is :data:`SWINGUP` (:func:`~ctrnn_torchrl.envs.make_swingup_env`:
@@ -44,7 +45,9 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
     ``("truth", ...)``; with ``full_observation`` the speed too, the fully
     observed reference; with ``radians`` in rad and rad/s, centred) or a
     Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env` with the entries
-    ``hide`` removed, on the task's own scales). Both end with
+    ``hide`` removed, on the task's own scales). With ``last_action`` the
+    previous action is appended to the observation (zero at a reset;
+    :func:`~ctrnn_torchrl.envs.transforms.last_action_transforms`). Both end with
     ``RewardSum`` (``"episode_reward"``, the task's own reward).
 
     Examples:
@@ -57,13 +60,15 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
     if task == SWINGUP:
         if hide:
             raise ValueError("hide: the swing-up observes the angle alone already.")
-        env = make_swingup_env(num_envs, full_observation=full_observation, radians=radians)
+        env = make_swingup_env(num_envs, full_observation=full_observation, radians=radians, last_action=last_action)
         if seed is not None:
             env.set_seed(seed)
     else:
         if full_observation or radians:
             raise ValueError("full_observation and radians are the swing-up's; a Gymnasium task shows what hide leaves.")
         env = make_gym_env(task, num_envs, hide=list(hide), seeds=seed)
+        for t in last_action_transforms() if last_action else []:
+            env.append_transform(t)
     if "episode_reward" not in env.observation_spec.keys():
         env.append_transform(RewardSum())
     return env

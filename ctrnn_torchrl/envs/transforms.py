@@ -8,9 +8,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
-from torchrl.envs import ObservationTransform, Transform
+from torchrl.envs import CatTensors, ObservationTransform, Transform
 
-__all__ = ["AngleOnlyObservation", "HideObservation"]
+try:  # torchrl >= 0.15
+    from torchrl.envs.transforms import LastAction
+except ImportError:  # pragma: no cover - torchrl 0.14
+    LastAction = None
+
+__all__ = ["AngleOnlyObservation", "HideObservation", "last_action_transforms"]
 
 TRUTH = "truth"
 
@@ -237,3 +242,31 @@ class HideObservation(ObservationTransform):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(indices={self.indices}, in_key={self.in_keys[0]!r})"
+
+
+def last_action_transforms() -> list[Transform]:
+    """The previous action appended to ``"observation"``: TorchRL's ``LastAction``, then ``CatTensors``.
+
+    The observation becomes ``[observation, last action]`` (zeros at a reset),
+    the agent's own efference copy beside what the task shows, as the recurrent
+    agents of Ni et al.'s pomdp-baselines read it; ``"last_action"`` stays in the
+    tensordict too. Nothing of the task's hidden state is added. Needs
+    torchrl >= 0.15 (``LastAction``); on 0.14 it raises ``ImportError`` naming it.
+
+    Examples:
+        >>> from ctrnn_torchrl.envs import make_swingup_env
+        >>> env = make_swingup_env(2, radians=True)
+        >>> for t in last_action_transforms():
+        ...     _ = env.append_transform(t)
+        >>> roll = env.rollout(3)
+        >>> roll["observation"].shape
+        torch.Size([2, 3, 2])
+        >>> bool((roll["next", "observation"][..., 1:] == roll["action"]).all())
+        True
+    """
+    if LastAction is None:
+        import torchrl
+
+        raise ImportError(f"the last action as an input needs torchrl >= 0.15 (torchrl.envs.transforms.LastAction); "
+                          f"torchrl {torchrl.__version__} is installed")
+    return [LastAction(), CatTensors(["observation", "last_action"], "observation", del_keys=False, sort=False)]

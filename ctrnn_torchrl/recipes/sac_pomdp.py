@@ -52,7 +52,7 @@ from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
 from ..data import pad_slices
-from ..envs import check_hide, gym_spec, make_swingup_env
+from ..envs import check_hide, gym_spec, last_action_transforms, make_swingup_env
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.agents import QHead, tanh_actor
@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obs-to-heads", action=argparse.BooleanOptionalAction, default=False,
                    help="the heads read the current observation beside the core's features, as pomdp-baselines' "
                         "recurrent SAC (default: off)")
+    p.add_argument("--last-action", action=argparse.BooleanOptionalAction, default=False,
+                   help="each core reads the previous action beside the observation (zero at a reset), as "
+                        "pomdp-baselines' recurrent SAC; torchrl >= 0.15 (default: off)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
@@ -166,6 +169,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--buffer {args.buffer} must hold one batch of --slices x --slice-len steps")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
         parser.error(f"--target-entropy must be finite, got {args.target_entropy}")
+    if args.last_action:
+        try:
+            last_action_transforms()
+        except ImportError as err:
+            parser.error(f"--last-action: {err}")
     try:
         args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
     except ValueError as err:
@@ -278,9 +286,10 @@ def update(loss_fn, optims, updater, batch) -> dict:
     return {k: v.detach() for k, v in losses.items()}
 
 
-def robust_test(actor, full_observation: bool = False, radians: bool = False) -> bool:
+def robust_test(actor, full_observation: bool = False, radians: bool = False, last_action: bool = False) -> bool:
     """The swing-up's 20 s test: noise-free from rest, the last 15 s within 10 degrees of upright (``docs/readings.md``)."""
-    env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation, radians=radians)
+    env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation, radians=radians,
+                           last_action=last_action)
     for p in primers(actor):
         env.append_transform(p)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
@@ -296,8 +305,10 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     """One SAC run of memory ``kind`` with ``seed``; writes ``out/metrics.json`` and ``out/logs``; returns the metrics."""
     torch.manual_seed(seed)
     full = args.full_observation and args.task == SWINGUP
-    swingup = {"full_observation": full, "radians": args.radians} if args.task == SWINGUP else {}
-    env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, **swingup)
+    # the env's keywords, for training, evaluation, the 20 s test and the policy file's config
+    task_kw = {"full_observation": full, "radians": args.radians} if args.task == SWINGUP else {}
+    task_kw["last_action"] = args.last_action
+    env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, **task_kw)
     agent = make_agent(kind, args, env)
     actor = agent["policy"]
     for p in primers(actor):
@@ -314,7 +325,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     next_eval = args.eval_every
 
     def evaluate(episodes: int) -> dict:
-        return evaluate_policy(args.task, actor, hide=args.hide, primers=primers(actor), episodes=episodes, **swingup)
+        return evaluate_policy(args.task, actor, hide=args.hide, primers=primers(actor), episodes=episodes, **task_kw)
 
     t_start = t_collect = time.perf_counter()
     for batch in collector:
@@ -374,13 +385,13 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
         metrics["first_balance_wall_s"] = first_balance_wall
-        metrics["robust_balance"] = robust_test(actor, **swingup)
+        metrics["robust_balance"] = robust_test(actor, **task_kw)
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
     save_agent_policy(actor, agent["spec"], out / "policy.pt", metadata={
         "agent": f"SAC, {name}", "name": f"seed {seed}", "trials": frames // 120 if args.task == SWINGUP else None,
         "task": args.task, "hide": args.hide, "seed": seed, "frames": frames,
-        "config": swingup, "memory_key": None if kind == "mlp" else "actor_embed"})
+        "config": task_kw, "memory_key": None if kind == "mlp" else "actor_embed"})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
 
