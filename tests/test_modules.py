@@ -698,3 +698,37 @@ def test_the_nan_guard_breaks_no_graph_under_torch_compile():
     with pytest.raises(RuntimeError, match="non-finite 'observation'"):
         compiled(obs, is_init)
     torch._dynamo.reset()
+
+
+def test_ou_tanh_normal_sample_keeps_the_policys_marginal_and_correlates_it_in_time():
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from ctrnn_torchrl.modules import OUTanhNormalSample
+
+    c, n, steps = 5.0, 4000, 40
+    sample = OUTanhNormalSample(-2.0, 2.0, correlation_steps=c)
+    loc, scale = torch.full((n, 1), 0.3), torch.full((n, 1), 0.5)
+    td = TensorDict({"loc": loc, "scale": scale, "ou_eps": torch.zeros(n, 1),
+                     "is_init": torch.ones(n, 1, dtype=torch.bool)}, [n])
+    eps, actions = [], []
+    for t in range(steps):
+        out = sample(td.clone())
+        eps.append(out["next", "ou_eps"])
+        actions.append(out["action"])
+        td.set("ou_eps", out["next", "ou_eps"])
+        td.set("is_init", torch.zeros(n, 1, dtype=torch.bool))
+    eps, actions = torch.stack(eps), torch.stack(actions)
+    torch.testing.assert_close(actions, 2.0 * torch.tanh(loc + scale * eps))  # the TanhNormal's map on [-2, 2]
+    assert eps.std(1).sub(1).abs().max() < 0.08  # N(0, 1) at every step, the first included
+    lag1 = (eps[1:] * eps[:-1]).mean()
+    assert abs(lag1 - math.exp(-1 / c)) < 0.03  # correlated over c steps (white noise: 0)
+    td.set("is_init", torch.ones(n, 1, dtype=torch.bool))
+    fresh = sample(td.clone())["next", "ou_eps"]  # a trial's start forgets the last trial's noise
+    assert abs((fresh * eps[-1]).mean()) < 0.06
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        kept = sample(td.clone().set("action", torch.zeros(n, 1)))
+    assert (kept["action"] == 0).all() and ("next", "ou_eps") not in kept.keys(True)
+    with pytest.raises(ValueError, match="correlation_steps"):
+        OUTanhNormalSample(-2.0, 2.0, correlation_steps=0.0)
+    with pytest.raises(ValueError, match="high > low"):
+        OUTanhNormalSample(2.0, -2.0)

@@ -298,3 +298,26 @@ def test_the_cores_can_read_the_last_action_and_the_policy_file_keeps_it(tmp_pat
     assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)
     scores = write_swingup_gif(policy, tmp_path / "play.gif", seconds=6)  # play's env adds the last action too
     assert (tmp_path / "play.gif").exists() and scores["return"] == pytest.approx(ev["returns"][0], abs=1e-4)
+
+
+def test_collection_can_correlate_the_policys_noise_in_time(tmp_path):
+    from ctrnn_torchrl.modules import OUTanhNormalSample
+    from tensordict.nn import TensorDictSequential
+
+    args = sac.parse_args(["--env", "swingup", "--core", "gru", "--hidden", "8", "--head", "16"])
+    env = make_task_env("swingup", 2, seed=0, radians=True)
+    actor = sac.make_agent("gru", args, env)["policy"]
+    collect = TensorDictSequential(actor, OUTanhNormalSample(-2.0, 2.0, correlation_steps=6.0))
+    for p in sac.primers(collect):  # the actor core's state and the noise's
+        env.append_transform(p)
+    roll = env.rollout(130, collect, break_when_any_done=False)
+    eps, nxt, init = roll["ou_eps"], roll["next", "ou_eps"], roll["is_init"].squeeze(-1)
+    assert torch.equal(eps[:, 1:][~init[:, 1:]], nxt[:, :-1][~init[:, 1:]])  # carried from step to step
+    assert init[:, 120].all() and (eps[:, 120] == 0).all()  # the primer's zero at a reset, then a fresh draw
+    lag1 = torch.corrcoef(torch.stack([nxt[:, 1:120].flatten(), nxt[:, :119].flatten()]))[0, 1]
+    assert lag1 > 0.6  # exp(-1/6) = 0.85; white noise ~0
+    with pytest.raises(SystemExit):
+        sac.parse_args(["--env", "swingup", "--explore-correlation", "-1"])
+    assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--explore-correlation", "5"] + TINY) == 0
+    m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
+    assert m["settings"]["explore_correlation"] == 5.0 and m["frames"] == 360

@@ -3,11 +3,11 @@ from .agents import QHead, tanh_actor
 from .cell import CTRNNCell
 from .cores import make_core
 from .ctrnn import CTRNNModule
-from .exploration import TrialOUNoise
+from .exploration import OUTanhNormalSample, TrialOUNoise
 from .head import ActorCriticHead
 from .policy import load_policy, save_agent_policy, save_policy
 
 __all__ = [
-    "ActorCriticHead", "CTRNNCell", "CTRNNModule", "QHead", "TrialOUNoise", "load_policy", "make_core", "save_agent_policy",
+    "ActorCriticHead", "CTRNNCell", "CTRNNModule", "OUTanhNormalSample", "QHead", "TrialOUNoise", "load_policy", "make_core", "save_agent_policy",
     "save_policy", "tanh_actor",
 ]

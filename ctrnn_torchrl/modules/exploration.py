@@ -1,4 +1,6 @@
-"""Exploration noise on the action output: one Ornstein-Uhlenbeck sequence per trial.
+"""Exploration noise correlated in time: one Ornstein-Uhlenbeck sequence per trial on the action output
+(:class:`TrialOUNoise`, the paper's learner), and a squashed Gaussian policy sampled with OU noise in place
+of white noise (:class:`OUTanhNormalSample`, SAC's collection).
 
 See docs/readings.md, "What it leaves open, and our readings" (exploration noise).
 """
@@ -11,10 +13,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .. import _native
 
-__all__ = ["TrialOUNoise"]
+__all__ = ["OUTanhNormalSample", "TrialOUNoise"]
 
 
 class TrialOUNoise(TensorDictModuleBase):
@@ -115,4 +118,94 @@ class TrialOUNoise(TensorDictModuleBase):
         noise = torch.gather(self.noise.expand(*tensordict.batch_size, -1), -1, step.reshape(*tensordict.batch_size, 1))
         action = tensordict.get(action_key)
         tensordict.set(action_key, (action + noise.to(action.dtype)).clamp(self.low, self.high))
+        return tensordict
+
+
+class OUTanhNormalSample(TensorDictModuleBase):
+    """Samples a ``TanhNormal`` policy with unit Ornstein-Uhlenbeck noise in place of white noise.
+
+    A SAC actor's action is ``mid + half * tanh(loc + scale * eps)`` with ``eps``
+    white, drawn afresh each step; at 20 Hz the pendulum filters such noise out
+    (the finding :class:`TrialOUNoise` records for the paper's learner). Placed
+    after the actor in the collecting policy, this module redraws the action
+    with ``eps_t = a eps_{t-1} + sqrt(1 - a^2) xi_t`` (``a = exp(-1 / correlation_steps)``,
+    ``xi`` white): each ``eps_t`` is still N(0, 1), so the action's distribution
+    at every step is the policy's own, only correlated in time, as in Eberhard
+    et al.'s colored-noise exploration for SAC. ``eps`` starts afresh (N(0, 1)) at
+    ``is_init`` and lives in the tensordict as a recurrent state (``noise_key``,
+    written to ``("next", noise_key)``; :meth:`make_tensordict_primer`). SAC is
+    off-policy: the losses need no log-probability of the behaviour. Outside
+    ``ExplorationType.RANDOM`` (a noise-free evaluation) the action is left as it is.
+
+    Args:
+        low, high: the action box of the actor's ``TanhNormal``.
+        correlation_steps: the noise's correlation time in steps (> 0).
+
+    Keyword Args:
+        loc_key, scale_key: the actor's ``TanhNormal`` parameters (``"loc"``, ``"scale"``).
+        action_key: the action written (``"action"``).
+        noise_key: the noise state (``"ou_eps"``).
+        is_init_key: where a trial starts (``InitTracker``'s ``"is_init"``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> sample = OUTanhNormalSample(-2.0, 2.0, correlation_steps=5.0)
+        >>> td = TensorDict({"loc": torch.zeros(3, 1), "scale": torch.ones(3, 1), "ou_eps": torch.zeros(3, 1),
+        ...                  "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+        >>> out = sample(td)
+        >>> out["action"].abs().max() < 2, out["next", "ou_eps"].shape
+        (tensor(True), torch.Size([3, 1]))
+        >>> sample.make_tensordict_primer().primers["ou_eps"].shape
+        torch.Size([1])
+    """
+
+    def __init__(
+        self,
+        low,
+        high,
+        correlation_steps: float = 5.0,
+        *,
+        loc_key: NestedKey = "loc",
+        scale_key: NestedKey = "scale",
+        action_key: NestedKey = "action",
+        noise_key: str = "ou_eps",
+        is_init_key: NestedKey = "is_init",
+    ) -> None:
+        super().__init__()
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        if not (math.isfinite(correlation_steps) and correlation_steps > 0):
+            raise ValueError(f"correlation_steps must be a finite number > 0, got {correlation_steps!r}.")
+        if not (high > low).all():
+            raise ValueError(f"need high > low, got low={low.tolist()}, high={high.tolist()}.")
+        self.register_buffer("mid", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
+        self.correlation_steps = float(correlation_steps)
+        self.decay = math.exp(-1.0 / correlation_steps)
+        self.in_keys = [loc_key, scale_key, noise_key, is_init_key]
+        self.out_keys = [action_key, ("next", noise_key)]
+
+    def make_tensordict_primer(self):
+        """The :class:`~torchrl.envs.TensorDictPrimer` of the noise state (zeros of the action's size; redrawn at ``is_init``)."""
+        from torchrl.data import Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        return TensorDictPrimer({self.in_keys[2]: Unbounded(shape=self.half_range.shape[-1:] or (1,))}, expand_specs=True)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        loc_key, scale_key, noise_key, init_key = self.in_keys
+        loc, scale = tensordict.get(loc_key), tensordict.get(scale_key)
+        fresh = torch.randn_like(loc)
+        prev = tensordict.get(noise_key, None)
+        if prev is None:
+            eps = fresh
+        else:
+            eps = self.decay * prev + math.sqrt(1.0 - self.decay ** 2) * fresh
+            init = tensordict.get(init_key, None)
+            if init is not None:
+                eps = torch.where(init.expand_as(eps), fresh, eps)
+        tensordict.set(self.out_keys[0], self.mid + self.half_range * torch.tanh(loc + scale * eps))
+        tensordict.set(self.out_keys[1], eps)
         return tensordict

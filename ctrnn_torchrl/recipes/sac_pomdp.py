@@ -38,7 +38,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
@@ -56,6 +56,7 @@ from ..envs import check_hide, gym_spec, last_action_transforms, make_swingup_en
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.agents import QHead, tanh_actor
+from ..modules.exploration import OUTanhNormalSample
 from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_ctrnn_settings
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
@@ -120,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--last-action", action=argparse.BooleanOptionalAction, default=False,
                    help="each core reads the previous action beside the observation (zero at a reset), as "
                         "pomdp-baselines' recurrent SAC; torchrl >= 0.15 (default: off)")
+    p.add_argument("--explore-correlation", type=float, default=0.0, metavar="STEPS",
+                   help="collect with the policy's noise correlated over STEPS steps (an OU sequence in place of "
+                        "white noise, modules.OUTanhNormalSample); 0: white, TorchRL's own sampling (default 0)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
@@ -167,6 +171,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--gamma must lie in [0, 1] and --tau in (0, 1]")
     if args.buffer < args.slices * args.slice_len:
         parser.error(f"--buffer {args.buffer} must hold one batch of --slices x --slice-len steps")
+    if not (math.isfinite(args.explore_correlation) and args.explore_correlation >= 0):
+        parser.error(f"--explore-correlation must be a finite number of steps >= 0, got {args.explore_correlation}")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
         parser.error(f"--target-entropy must be finite, got {args.target_entropy}")
     if args.last_action:
@@ -311,13 +317,17 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     env = make_task_env(args.task, 1, hide=args.hide, seed=1000 * seed, **task_kw)
     agent = make_agent(kind, args, env)
     actor = agent["policy"]
-    for p in primers(actor):
+    collect = actor  # what acts in training: the actor, its noise correlated in time if asked
+    if args.explore_correlation:
+        space = env.action_spec_unbatched.space
+        collect = TensorDictSequential(actor, OUTanhNormalSample(space.low, space.high, args.explore_correlation))
+    for p in primers(collect):
         env.append_transform(p)
     sac = make_loss(kind, args, agent, env.action_spec_unbatched)
     loss_fn, updater, optims, target_entropy = sac["loss"], sac["updater"], sac["optims"], sac["target_entropy"]
     buffer = make_buffer(args)
     batches = -(-args.frames // args.frames_per_batch)
-    collector = Collector(env, actor, frames_per_batch=args.frames_per_batch,
+    collector = Collector(env, collect, frames_per_batch=args.frames_per_batch,
                           total_frames=batches * args.frames_per_batch, init_random_frames=args.init_random_frames)
     logger = CSVLogger(exp_name="sac", log_dir=str(out / "logs"))
     evals, balances, first_balance, first_balance_wall, frames, updates, debt = [], [], None, None, 0, 0, 0.0
