@@ -187,9 +187,20 @@ def test_the_target_entropy_is_sb3s_on_the_action_box_unless_given():
     assert loss.target_entropy.item() == pytest.approx(-1.0)  # SACLoss's "auto": the default the recipe replaces
 
 
-def test_a_run_records_the_target_entropy_it_aimed_at(tmp_path):
-    assert sac.main(["--core", "mlp", "--full-observation", "--out", str(tmp_path), "--target-entropy", "-2.5"] + TINY) == 0
-    assert json.loads((tmp_path / "mlp" / "seed0" / "metrics.json").read_text())["target_entropy"] == -2.5
+def test_a_run_records_the_target_entropy_it_aimed_at_and_the_alpha_it_started_from(tmp_path):
+    assert sac.main(["--core", "mlp", "--full-observation", "--out", str(tmp_path), "--target-entropy", "-2.5",
+                     "--alpha-init", "0.01"] + TINY) == 0
+    m = json.loads((tmp_path / "mlp" / "seed0" / "metrics.json").read_text())
+    assert m["target_entropy"] == -2.5 and m["settings"]["alpha_init"] == 0.01
+    alpha = (tmp_path / "mlp" / "seed0" / "logs" / "sac" / "scalars" / "alpha.csv").read_text().split()[0]
+    assert float(alpha.split(",")[1]) == pytest.approx(0.01, rel=0.05)  # after the first round of updates
+    args = sac.parse_args(["--env", "swingup", "--alpha-init", "0.05"])
+    agent = sac.make_agent("gru", args, make_task_env("swingup", 1, seed=0))
+    loss = sac.make_loss("gru", args, agent, make_task_env("swingup", 1, seed=0).action_spec_unbatched)["loss"]
+    assert loss.log_alpha.exp().item() == pytest.approx(0.05)
+    for bad in ("0", "-1", "nan"):
+        with pytest.raises(SystemExit):
+            sac.parse_args(["--env", "swingup", "--alpha-init", bad])
 
 
 def _trials(lengths, terminated_last=True):

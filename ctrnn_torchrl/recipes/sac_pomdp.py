@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-entropy", type=float, default=None,
                    help="the entropy the learnt coefficient aims at, in nats of the action box "
                         "(default: sb3's, -dim(A) on the box scaled to [-1, 1])")
+    p.add_argument("--alpha-init", type=float, default=1.0,
+                   help="the entropy coefficient's start (default 1.0, sb3's; pomdp-baselines' recurrent SAC: 0.01)")
     p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
                    help="the swing-up's observation in rad (and rad/s), centred; --no-radians: the paper's [0, 1] "
                         "(default: the task's)")
@@ -173,6 +175,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--buffer {args.buffer} must hold one batch of --slices x --slice-len steps")
     if not (math.isfinite(args.explore_correlation) and args.explore_correlation >= 0):
         parser.error(f"--explore-correlation must be a finite number of steps >= 0, got {args.explore_correlation}")
+    if not (math.isfinite(args.alpha_init) and args.alpha_init > 0):
+        parser.error(f"--alpha-init must be a finite number > 0, got {args.alpha_init}")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
         parser.error(f"--target-entropy must be finite, got {args.target_entropy}")
     if args.last_action:
@@ -217,13 +221,14 @@ def make_agent(kind: str, args, env) -> dict:
 
 
 def make_loss(kind: str, args, agent: dict, action_spec: Bounded) -> dict:
-    """The recipe's SAC on ``agent``: ``"loss"`` (:class:`RecurrentSACLoss`, twin Q, TD(0) at ``--gamma``),
+    """The recipe's SAC on ``agent``: ``"loss"`` (:class:`RecurrentSACLoss`, twin Q, TD(0) at ``--gamma``, alpha from ``--alpha-init``),
     ``"updater"`` (the targets' :class:`~torchrl.objectives.SoftUpdate`), ``"optims"`` (Adam for the actor,
     the critics, alpha), ``"params"`` (the trained ones) and ``"target_entropy"`` (``--target-entropy``, else sb3's)."""
     target_entropy = sb3_target_entropy(action_spec) if args.target_entropy is None else args.target_entropy
     loss = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
                             critic_core=agent["critic_core"], burn_in=0 if kind == "mlp" else args.burn_in,
-                            num_qvalue_nets=2, loss_function="l2", alpha_init=1.0, target_entropy=target_entropy)
+                            num_qvalue_nets=2, loss_function="l2", alpha_init=args.alpha_init,
+                            target_entropy=target_entropy)
     loss.make_value_estimator(gamma=args.gamma)
     actor_params = list(loss.actor_network_params.values(True, True)) + list(loss.actor_core.parameters())
     critic_params = list(loss.qvalue_network_params.values(True, True)) + list(loss.critic_core_params.values(True, True))
