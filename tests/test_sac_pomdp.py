@@ -40,7 +40,7 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
     # policy.pt: load_policy rebuilds the actor, and it acts as it did at the end of training
     policy = load_policy(tmp_path / core / "seed0" / "policy.pt")
     config = policy.metadata["config"]
-    assert policy.metadata["seed"] == 0 and config == {"full_observation": core == "mlp", "radians": True}
+    assert policy.metadata["seed"] == 0 and config == {"full_observation": core == "mlp", "radians": True, "last_action": False}
     ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, **config)
     assert ev["returns"][0] == pytest.approx(m["final_eval_return"], abs=1e-4)
     if core == "ctrnn":  # what recipes/play.py draws: the run, with the memory unit nearest the hidden speed
@@ -329,6 +329,8 @@ def test_collection_can_correlate_the_policys_noise_in_time(tmp_path):
     assert lag1 > 0.6  # exp(-1/6) = 0.85; white noise ~0
     with pytest.raises(SystemExit):
         sac.parse_args(["--env", "swingup", "--explore-correlation", "-1"])
+    assert sac.parse_args(["--env", "swingup"]).explore_correlation == 5.0  # the swing-up's default
+    assert sac.parse_args(["--env-id", "Pendulum-v1"]).explore_correlation == 0.0  # white: TorchRL's own sampling
     assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--explore-correlation", "5"] + TINY) == 0
     m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
     assert m["settings"]["explore_correlation"] == 5.0 and m["frames"] == 360

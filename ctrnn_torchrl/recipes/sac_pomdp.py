@@ -68,16 +68,21 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 #: 0.005, gamma 0.99), the recurrent cores of 64 units. frames_per_batch: steps collected between rounds
 #: of updates (the swing-up: one 6 s trial); utd: updates per collected step. radians (the swing-up's
 #: observation in rad and rad/s, centred, not the paper's [0, 1]): on [0, 1] neither sb3's SAC nor this
-#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did.
+#: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did. explore_correlation
+#: (the swing-up's 5 steps, not sb3's white noise): white noise at 20 Hz barely moves the torque-limited
+#: pendulum, and the recurrent agents never found the swing with it; OU noise over 5 steps (the paper
+#: learner's) had the CTRNN agent's training trials at 10-45 of ~85 within 100 trials (docs/sac_pomdp.md).
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
-                  radians=True),
+                  radians=True, explore_correlation=5.0),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000),
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
+                        explore_correlation=0.0),
 }
 GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=8, slice_len=32, burn_in=8, utd=1.0,
-                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000)
+                        lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000,
+                        explore_correlation=0.0)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -123,9 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--last-action", action=argparse.BooleanOptionalAction, default=False,
                    help="each core reads the previous action beside the observation (zero at a reset), as "
                         "pomdp-baselines' recurrent SAC; torchrl >= 0.15 (default: off)")
-    p.add_argument("--explore-correlation", type=float, default=0.0, metavar="STEPS",
+    p.add_argument("--explore-correlation", type=float, default=None, metavar="STEPS",
                    help="collect with the policy's noise correlated over STEPS steps (an OU sequence in place of "
-                        "white noise, modules.OUTanhNormalSample); 0: white, TorchRL's own sampling (default 0)")
+                        "white noise, modules.OUTanhNormalSample); 0: white, TorchRL's own sampling "
+                        "(default: the task's, 5 on the swing-up, else 0)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
