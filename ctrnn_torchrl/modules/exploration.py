@@ -137,6 +137,9 @@ class OUTanhNormalSample(TensorDictModuleBase):
     off-policy: the losses need no log-probability of the behaviour. Outside
     ``ExplorationType.RANDOM`` (a noise-free evaluation) the action is left as it is.
 
+    The map is that of TorchRL's :class:`~torchrl.modules.TanhNormal` with its
+    defaults (``tanh_loc=False``), as :func:`~ctrnn_torchrl.modules.tanh_actor` builds it.
+
     Args:
         low, high: the action box of the actor's ``TanhNormal``.
         correlation_steps: the noise's correlation time in steps (> 0).

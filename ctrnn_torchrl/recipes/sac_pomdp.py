@@ -56,8 +56,8 @@ from ..envs import check_hide, gym_spec, last_action_transforms, make_swingup_en
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
 from ..learners.cli import parse_ints
 from ..modules.agents import QHead, tanh_actor
-from ..modules.exploration import OUTanhNormalSample
 from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_ctrnn_settings
+from ..modules.exploration import OUTanhNormalSample
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
 
@@ -70,8 +70,8 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 #: observation in rad and rad/s, centred, not the paper's [0, 1]): on [0, 1] neither sb3's SAC nor this
 #: recipe's learnt it with the speed observed (docs/sac_pomdp.md), in rad sb3's did. explore_correlation
 #: (the swing-up's 5 steps, not sb3's white noise): white noise at 20 Hz barely moves the torque-limited
-#: pendulum, and the recurrent agents never found the swing with it; OU noise over 5 steps (the paper
-#: learner's) had the CTRNN agent's training trials at 10-45 of ~85 within 100 trials (docs/sac_pomdp.md).
+#: pendulum, and the recurrent agents' trials paid below 0.7 of ~85 for 160 trials with it; with OU noise
+#: over 5 steps (the paper learner's) the CTRNN agent's paid 12-47 from trial 21 on (docs/sac_pomdp.md).
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
