@@ -6,7 +6,8 @@ draws ``--slices`` slices of ``--slice-len`` steps that never cross an episode's
 end (an episode shorter than that, cut short by a termination, whole and padded,
 its padding out of the losses)::
 
-    env (one task, entries hidden) + the actor core's primer -> Collector (--frames-per-batch)
+    env (one task, entries hidden) + the actor core's primer -> Collector (--frames-per-batch; the actor's
+    TanhNormal sampled with OU noise over --explore-correlation steps, OUTanhNormalSample: the swing-up's default)
     -> TensorDictReplayBuffer(LazyTensorStorage, SliceSampler(slice_len))
     -> per collected step, --utd updates: a batch of slices [slices, L] -> SACLoss in recurrent mode
        (twin Q, target critics by SoftUpdate, learnt entropy coefficient) on steps >= --burn-in
