@@ -185,6 +185,7 @@ class OUTanhNormalSample(TensorDictModuleBase):
         self.register_buffer("half_range", (high - low) / 2)
         self.correlation_steps = float(correlation_steps)
         self.decay = math.exp(-1.0 / correlation_steps)
+        self.innovation = math.sqrt(1.0 - self.decay ** 2)  # keeps eps at unit variance
         self.in_keys = [loc_key, scale_key, noise_key, is_init_key]
         self.out_keys = [action_key, ("next", noise_key)]
 
@@ -205,7 +206,7 @@ class OUTanhNormalSample(TensorDictModuleBase):
         if prev is None:
             eps = fresh
         else:
-            eps = self.decay * prev + math.sqrt(1.0 - self.decay ** 2) * fresh
+            eps = self.decay * prev + self.innovation * fresh
             init = tensordict.get(init_key, None)
             if init is not None:
                 eps = torch.where(init.expand_as(eps), fresh, eps)

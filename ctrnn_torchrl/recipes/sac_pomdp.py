@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 import torch
+import torchrl
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
@@ -53,8 +54,9 @@ from ..analysis.agents import report
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
 from ..data import pad_slices
-from ..envs import check_hide, gym_spec, last_action_transforms, make_swingup_env
+from ..envs import check_hide, gym_spec, make_swingup_env
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP, make_task_env
+from ..envs.transforms import LastAction
 from ..learners.cli import parse_ints
 from ..modules.agents import QHead, tanh_actor
 from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_ctrnn_settings
@@ -186,11 +188,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--alpha-init must be a finite number > 0, got {args.alpha_init}")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
         parser.error(f"--target-entropy must be finite, got {args.target_entropy}")
-    if args.last_action:
-        try:
-            last_action_transforms()
-        except ImportError as err:
-            parser.error(f"--last-action: {err}")
+    if args.last_action and LastAction is None:
+        parser.error(f"--last-action needs torchrl >= 0.15 (torchrl.envs.transforms.LastAction); "
+                     f"torchrl {torchrl.__version__} is installed")
     try:
         args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
     except ValueError as err:
