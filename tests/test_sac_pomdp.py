@@ -334,3 +334,31 @@ def test_collection_can_correlate_the_policys_noise_in_time(tmp_path):
     assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--explore-correlation", "5"] + TINY) == 0
     m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
     assert m["settings"]["explore_correlation"] == 5.0 and m["frames"] == 360
+
+
+def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monkeypatch):
+    # the second trial's check "balances" and its 20 s test passes; the final weights fail the test
+    real_evaluate, calls, robust = sac.evaluate_policy, [], iter([True, False])
+
+    def evaluate(*a, episodes, **kw):
+        out = real_evaluate(*a, episodes=episodes, **kw)
+        if episodes == 1:
+            calls.append(1)
+            out["balanced"] = [len(calls) == 2]
+        return out
+
+    monkeypatch.setattr(sac, "evaluate_policy", evaluate)
+    monkeypatch.setattr(sac, "robust_test", lambda actor, **kw: next(robust))
+    assert sac.main(["--core", "gru", "--out", str(tmp_path)] + TINY) == 0
+    m = json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())
+    assert m["first_balance_trial"] == 2 and m["kept_trial"] == 2
+    assert m["robust_balance"] is True and m["final_robust_balance"] is False
+    assert [c.get("robust", False) for c in m["balance_checks"]] == [False, True, False]
+    policy = load_policy(tmp_path / "gru" / "seed0" / "policy.pt")  # the weights of trial 2's check, not the last
+    assert policy.metadata["trials"] == 2
+    ev = real_evaluate("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
+    assert ev["returns"][0] == pytest.approx(m["balance_checks"][1]["return"], rel=1e-4, abs=0)
+    assert ev["returns"][0] != pytest.approx(m["final_eval_return"], rel=1e-2, abs=0)
+    assert sac.parse_args(["--env", "swingup"]).keep and not sac.parse_args(["--env-id", "Pendulum-v1"]).keep
+    with pytest.raises(SystemExit):
+        sac.parse_args(["--env-id", "Pendulum-v1", "--keep"])

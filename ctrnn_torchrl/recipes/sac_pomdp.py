@@ -31,6 +31,7 @@ balance test after every trial and the 20 s robust test at the end.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import sys
@@ -75,17 +76,20 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 #: (the swing-up's 5 steps, not sb3's white noise): white noise at 20 Hz barely moves the torque-limited
 #: pendulum, and the recurrent agents' trials paid below 0.7 of ~85 for 160 trials with it; with OU noise
 #: over 5 steps (the paper learner's) the CTRNN agent's paid 12-47 from trial 21 on (docs/sac_pomdp.md).
+#: keep (the swing-up's; sb3 saves the final policy): every run that balanced lost it again before its end,
+#: so after each balanced check the 20 s test runs, and policy.pt is the last policy that passed it when the
+#: final one fails it, as the package's own learner undoes the updates that lose a balance.
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
-                  radians=True, explore_correlation=5.0),
+                  radians=True, explore_correlation=5.0, keep=True),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
-                        explore_correlation=0.0),
+                        explore_correlation=0.0, keep=False),
 }
 GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000,
-                        explore_correlation=0.0)
+                        explore_correlation=0.0, keep=False)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -135,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="collect with the policy's noise correlated over STEPS steps (an OU sequence in place of "
                         "white noise, modules.OUTanhNormalSample); 0: white, TorchRL's own sampling "
                         "(default: the task's, 5 on the swing-up, else 0)")
+    p.add_argument("--keep", action=argparse.BooleanOptionalAction, default=None,
+                   help="the swing-up's: after each balanced check the 20 s test, and policy.pt the last policy that "
+                        "passed it if the final one fails it (default: on for the swing-up; --no-keep: the final)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                    help=f"noise-free episodes per evaluation (default {EVAL_EPISODES})")
     return p
@@ -158,6 +165,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     else:
         if args.radians:
             parser.error("--radians is the swing-up's (--env swingup)")
+        if args.keep:
+            parser.error("--keep is the swing-up's (--env swingup): it keeps a policy by the 20 s balance test")
         if args.full_observation and args.hide:
             parser.error("--full-observation hides nothing: drop --hide")
         try:
@@ -343,6 +352,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
                           total_frames=batches * args.frames_per_batch, init_random_frames=args.init_random_frames)
     logger = CSVLogger(exp_name="sac", log_dir=str(out / "logs"))
     evals, balances, first_balance, first_balance_wall, frames, updates, debt = [], [], None, None, 0, 0, 0.0
+    kept = None  # the last checked policy that held the 20 s test (--keep): its frames and weights
     clock = {"collect": 0.0, "train": 0.0, "eval": 0.0}
     next_eval = args.eval_every
 
@@ -378,6 +388,9 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
                 first_balance, first_balance_wall = frames, time.perf_counter() - t_start
                 print(f"{kind} seed {seed}: first balance at trial {frames // 120} ({frames} steps, "
                       f"{first_balance_wall:.0f} s)", file=sys.stderr, flush=True)
+            if trial["balanced"][0] and args.keep and robust_test(actor, **task_kw):
+                kept = {"frames": frames, "state": copy.deepcopy(actor.state_dict())}
+                balances[-1]["robust"] = True
         if frames >= next_eval or frames >= batches * args.frames_per_batch:
             evals.append(summarize_returns(frames, evaluate(args.eval_episodes)["returns"]))
             logger.log_scalar("eval_return", evals[-1]["return_mean"], step=frames)
@@ -407,11 +420,18 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
         metrics["first_balance_wall_s"] = first_balance_wall
-        metrics["robust_balance"] = robust_test(actor, **task_kw)
+        metrics["final_robust_balance"] = robust_test(actor, **task_kw)  # the last weights'
+        if kept is not None and not metrics["final_robust_balance"]:  # policy.pt: the kept policy
+            actor.load_state_dict(kept["state"])
+            frames_kept = kept["frames"]
+        else:
+            frames_kept = frames
+        metrics["kept_trial"] = frames_kept // 120  # the trial after which policy.pt's weights were checked
+        metrics["robust_balance"] = metrics["final_robust_balance"] or kept is not None  # policy.pt's
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
     save_agent_policy(actor, agent["spec"], out / "policy.pt", metadata={
-        "agent": f"SAC, {name}", "name": f"seed {seed}", "trials": frames // 120 if args.task == SWINGUP else None,
+        "agent": f"SAC, {name}", "name": f"seed {seed}", "trials": metrics.get("kept_trial"),
         "task": args.task, "hide": args.hide, "seed": seed, "frames": frames,
         "config": task_kw, "memory_key": None if kind == "mlp" else "actor_embed"})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
