@@ -156,7 +156,10 @@ def test_the_task_tables_ctrnn_tau_and_set_over_it():
     assert ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["tau"] == measured
     assert len(ppo.parse_args(["--env-id", "CartPole-v1", "--hidden", "16"]).ctrnn["tau"]) == 16
     assert ppo.parse_args(["--env-id", "CartPole-v1", "--set", "tau=3"]).ctrnn["tau"] == 3.0
-    assert ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn["tau"] == 2.0
+    pendulum = ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn
+    assert pendulum["tau"] == 2.0 and pendulum["centred"]  # Pendulum's CTRNN: one tau, its features centred
+    assert not ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["centred"]
+    assert not ppo.parse_args(["--env-id", "Pendulum-v1", "--set", "centred=False"]).ctrnn["centred"]
 
 
 def test_mountaincars_ctrnn_has_its_own_units_and_centred_features_unless_the_flags_say_otherwise():
