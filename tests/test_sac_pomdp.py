@@ -36,7 +36,9 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
     assert m["core_parameters"] > 0 and m["full_observation"] == (core == "mlp")
     assert m["burn_in"] == (0 if core == "mlp" else 3)  # no state to warm in an MLP: every step of a slice counts
     assert list((tmp_path / core / "seed0" / "logs").rglob("loss_qvalue.csv"))
-    assert f"| {core} | 1 |" in (tmp_path / "summary.md").read_text()
+    summary = (tmp_path / "summary.md").read_text()
+    assert f"| {core} | 1 |" in summary and "robust (20 s), per seed |" in summary
+    assert summary.split(f"| {core} | 1 |")[1].split("\n")[0].endswith(f" {'yes' if m['robust_balance'] else 'no'} |")
     # policy.pt: load_policy rebuilds the actor, and it acts as it did at the end of training
     policy = load_policy(tmp_path / core / "seed0" / "policy.pt")
     config = policy.metadata["config"]

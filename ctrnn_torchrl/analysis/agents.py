@@ -4,7 +4,7 @@ Each run is a folder ``OUT/<core>/seed<N>/`` with a ``metrics.json`` that holds
 at least ``core``, ``seed``, ``task``, ``hidden``, ``frames``,
 ``final_eval_return``, ``evals`` (``[{"frames", "return_mean", "return_std"}]``),
 ``steps_per_s`` and ``core_parameters`` (swing-up runs: also
-``first_balance_frames``). :func:`report` reads them all, whichever command
+``first_balance_trials``, and ``robust_balance`` where the 20 s test ran). :func:`report` reads them all, whichever command
 wrote them, and writes ``OUT/summary.md`` and ``OUT/learning_curve.png``.
 """
 from __future__ import annotations
@@ -49,8 +49,12 @@ def summary_table(runs: dict[str, list[dict]], *, title: str | None = None) -> s
              "noise-free episodes from the seeded starts; mean ± std (population) over seeds.", ""]
     head = "| core | seeds | final eval return | per seed | steps/s | s per 1k steps | core params |"
     sep = "|---|---|---|---|---|---|---|"
+    robust = swingup and any("robust_balance" in m for rs in runs.values() for m in rs)
     if swingup:
         head += " first balance (trials), per seed |"
+        sep += "---|"
+    if robust:  # the saved policy's 20 s test (SAC's: the kept policy, docs/sac_pomdp.md); - where not run
+        head += " robust (20 s), per seed |"
         sep += "---|"
     lines += [head, sep]
     for core, rs in runs.items():
@@ -60,6 +64,9 @@ def summary_table(runs: dict[str, list[dict]], *, title: str | None = None) -> s
                f"{statistics.fmean(1000 / m['steps_per_s'] for m in rs):.2f} | {rs[0]['core_parameters']} |")
         if swingup:
             row += " " + ", ".join(str(m.get("first_balance_trials")) for m in rs) + " |"
+        if robust:
+            marks = {True: "yes", False: "no", None: "-"}
+            row += " " + ", ".join(marks[m.get("robust_balance")] for m in rs) + " |"
         lines.append(row)
     return "\n".join(lines) + "\n"
 
