@@ -357,7 +357,7 @@ def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monk
     assert m["robust_balance"] is True and m["final_robust_balance"] is False
     assert [c.get("robust", False) for c in m["balance_checks"]] == [False, True, False]
     policy = load_policy(tmp_path / "gru" / "seed0" / "policy.pt")  # the weights of trial 2's check, not the last
-    assert policy.metadata["trials"] == 2
+    assert policy.metadata["trials"] == 2 and policy.metadata["frames"] == 240
     ev = real_evaluate("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
     assert ev["returns"][0] == pytest.approx(m["balance_checks"][1]["return"], rel=1e-4, abs=0)
     assert ev["returns"][0] != pytest.approx(m["final_eval_return"], rel=1e-2, abs=0)

@@ -415,6 +415,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
                      if k not in ("core", "seeds", "out", "set", "report")},
     }
+    frames_kept = frames  # of the weights policy.pt holds
     if args.task == SWINGUP:
         metrics["first_balance_steps"] = first_balance
         metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
@@ -424,15 +425,13 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         if kept is not None and not metrics["final_robust_balance"]:  # policy.pt: the kept policy
             actor.load_state_dict(kept["state"])
             frames_kept = kept["frames"]
-        else:
-            frames_kept = frames
         metrics["kept_trial"] = frames_kept // 120  # the trial after which policy.pt's weights were checked
         metrics["robust_balance"] = metrics["final_robust_balance"] or kept is not None  # policy.pt's
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
     save_agent_policy(actor, agent["spec"], out / "policy.pt", metadata={
         "agent": f"SAC, {name}", "name": f"seed {seed}", "trials": metrics.get("kept_trial"),
-        "task": args.task, "hide": args.hide, "seed": seed, "frames": frames,
+        "task": args.task, "hide": args.hide, "seed": seed, "frames": frames_kept,
         "config": task_kw, "memory_key": None if kind == "mlp" else "actor_embed"})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
