@@ -22,7 +22,8 @@ rad (``make_swingup_env(radians=True)``; ``--no-radians``: the paper's ``[0, 1]`
 Evaluation (:mod:`ctrnn_torchrl.analysis.evaluation`): ``--eval-episodes``
 noise-free episodes of the deterministic action from the seeded starts, the
 state reset at each start, at ``--evals`` points; for the swing-up also the
-balance test after every trial and the 20 s robust test at the end.
+balance test after every trial and the 20 s robust test at the end (``--keep``, the swing-up's default:
+also after each balanced check, ``policy.pt`` then the last policy that passed it if the final one fails).
 
     python recipes/sac_pomdp.py --env swingup --core ctrnn --seeds 0-4 --frames 96000 --out runs/sac_swingup
     python recipes/sac_pomdp.py --env swingup --core mlp --full-observation --out runs/sac_swingup
