@@ -53,6 +53,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger
 
 from ..analysis.agents import report
+from ..analysis.animation import TRIAL_STEPS
 from ..analysis.evaluation import EVAL_EPISODES, evaluate_policy, summarize_returns
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
 from ..data import pad_slices
@@ -387,7 +388,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
             balances.append({"frames": frames, "return": trial["returns"][0], "balanced": bool(trial["balanced"][0])})
             if trial["balanced"][0] and first_balance is None:
                 first_balance, first_balance_wall = frames, time.perf_counter() - t_start
-                print(f"{kind} seed {seed}: first balance at trial {frames // 120} ({frames} steps, "
+                print(f"{kind} seed {seed}: first balance at trial {frames // TRIAL_STEPS} ({frames} steps, "
                       f"{first_balance_wall:.0f} s)", file=sys.stderr, flush=True)
             if trial["balanced"][0] and args.keep and robust_test(actor, **task_kw):
                 kept = {"frames": frames, "state": copy.deepcopy(actor.state_dict())}
@@ -419,14 +420,14 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     frames_kept = frames  # of the weights policy.pt holds
     if args.task == SWINGUP:
         metrics["first_balance_steps"] = first_balance
-        metrics["first_balance_trial"] = None if first_balance is None else first_balance // 120
+        metrics["first_balance_trial"] = None if first_balance is None else first_balance // TRIAL_STEPS
         metrics["first_balance_trials"] = metrics["first_balance_trial"]
         metrics["first_balance_wall_s"] = first_balance_wall
         metrics["final_robust_balance"] = robust_test(actor, **task_kw)  # the last weights'
         if kept is not None and not metrics["final_robust_balance"]:  # policy.pt: the kept policy
             actor.load_state_dict(kept["state"])
             frames_kept = kept["frames"]
-        metrics["kept_trial"] = frames_kept // 120  # the trial after which policy.pt's weights were checked
+        metrics["kept_trial"] = frames_kept // TRIAL_STEPS  # the trial after which policy.pt's weights were checked
         metrics["robust_balance"] = metrics["final_robust_balance"] or kept is not None  # policy.pt's
         metrics["balance_checks"] = balances
     name = {"ctrnn": "CTRNN", "gru": "GRU", "lstm": "LSTM", "mlp": "MLP"}[kind]
