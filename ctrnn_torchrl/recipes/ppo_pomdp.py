@@ -74,30 +74,32 @@ TASK_DEFAULTS = {
         num_envs=4, steps=1024, batch_size=128, seq_len=128, epochs=10, gamma=0.9, lmbda=0.95, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu",
-        ctrnn=dict(centred=True)),
+        norm_freeze=1.0, ctrnn=dict(centred=True)),
     "CartPole-v1": dict(  # CartPoleNoVel-v1; ctrnn: the CTRNN's tau spread log-evenly over 1.5-10 steps, one
         # per unit (not rl-zoo's: the CTRNN's own), which did better than one tau of 2 on tuning seeds 5-7
         num_envs=8, steps=32, batch_size=256, seq_len=32, epochs=20, gamma=0.98, lmbda=0.8, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="linear", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu",
-        ctrnn=dict(tau_spread=(1.5, 10.0))),
+        norm_freeze=1.0, ctrnn=dict(tau_spread=(1.5, 10.0))),
     "MountainCarContinuous-v0": dict(  # MountainCarContinuousNoVel-v0 (no activation_fn: sb3's tanh); ctrnn: its
         # features centred (gSDE's noise scales with them: uncentred, 2.5x the LSTM's) and 46 units (the LSTM's
         # parameters at 32), which left the full-force phase on 5 of 5 tuning seeds 5-9 (uncentred at 32: 2 of 5)
         num_envs=8, steps=1024, batch_size=256, seq_len=256, epochs=10, gamma=0.9999, lmbda=0.9, lr=7.77e-5,
         lr_schedule="constant", clip=0.1, clip_schedule="constant", ent_coef=0.00429, vf_coef=0.19, max_grad_norm=5.0,
         gsde=8, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=32, head=64, activation="tanh",
-        ctrnn=dict(centred=True, hidden=46)),
+        norm_freeze=1.0, ctrnn=dict(centred=True, hidden=46)),
     SWINGUP: dict(  # the paper's task; not in rl-zoo: Pendulum's settings on 16 whole 120-step trials per batch
         num_envs=16, steps=120, batch_size=480, seq_len=120, epochs=10, gamma=0.98, lmbda=0.95, lr=1e-3,
         lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-        gsde=4, log_std_init=0.0, norm_obs=False, norm_reward=True, hidden=64, head=64, activation="relu"),
+        gsde=4, log_std_init=0.0, norm_obs=False, norm_reward=True, hidden=64, head=64, activation="relu",
+        norm_freeze=1.0),
 }
 #: Other Gymnasium ids: sb3's PPO defaults, with rl-zoo's recurrent layout.
 GENERIC_DEFAULTS = dict(
     num_envs=8, steps=128, batch_size=256, seq_len=128, epochs=10, gamma=0.99, lmbda=0.95, lr=3e-4,
     lr_schedule="constant", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-    gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="tanh")
+    gsde=0, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="tanh",
+    norm_freeze=1.0)
 #: The heads' activations by name.
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
@@ -131,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("max-grad-norm", float, "gradient clipping norm"),
         ("gsde", int, "steps between gSDE noise draws (box actions; 0: a state-independent std)"),
         ("log-std-init", float, "the initial log std of the exploration noise"),
+        ("norm-freeze", float, "the fraction of --frames after which the observation's statistics stop "
+                               "updating (1: never, as sb3's VecNormalize)"),
     ):
         p.add_argument(f"--{name}", type=kind, default=None, help=f"{text} (default: the task's)")
     p.add_argument("--activation", choices=tuple(ACTIVATIONS), default=None,
@@ -182,6 +186,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name in ("gamma", "lmbda"):
         if not 0 <= getattr(args, name) <= 1:
             parser.error(f"--{name} must lie in [0, 1], got {getattr(args, name)}")
+    if not 0 < args.norm_freeze <= 1:
+        parser.error(f"--norm-freeze must lie in (0, 1], got {args.norm_freeze}")
     if args.ent_coef < 0 or args.vf_coef < 0 or args.gsde < 0:
         parser.error("--ent-coef, --vf-coef and --gsde must be >= 0")
     if args.steps % args.seq_len or args.batch_size % args.seq_len:
@@ -305,7 +311,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     logger = CSVLogger(exp_name="ppo", log_dir=str(out / "logs"))
     eval_at = {max(1, round(batches * k / args.evals)) for k in range(1, args.evals + 1)}
     chunks, per_minibatch = frames_per_batch // args.seq_len, args.batch_size // args.seq_len
-    evals, balances, first_balance, frames = [], [], None, 0
+    evals, balances, first_balance, frames, norm_frozen_at = [], [], None, 0, None
     clock = {"collect": 0.0, "train": 0.0, "eval": 0.0}
 
     def evaluate(episodes: int) -> dict:
@@ -323,6 +329,9 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         for group in optim.param_groups:
             group["lr"] = args.lr * (progress if args.lr_schedule == "linear" else 1.0)
         loss_fn.clip_epsilon.fill_(args.clip * (progress if args.clip_schedule == "linear" else 1.0))
+        if obs_norm is not None and not obs_norm.frozen and frames >= args.norm_freeze * args.frames and progress > 0:
+            obs_norm.freeze()  # the later batches are collected, trained on and evaluated with these statistics
+            norm_frozen_at = frames
         stats = []
         with set_recurrent_mode(True):
             with torch.no_grad():
@@ -364,7 +373,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
     metrics = {
         "core": kind, "seed": seed, "task": args.task, "hidden": args.hide, "frames": frames,
         "final_eval_return": evals[-1]["return_mean"], "final_eval_std": evals[-1]["return_std"],
-        "final_eval_episodes": args.eval_episodes, "evals": evals,
+        "final_eval_episodes": args.eval_episodes, "evals": evals, "norm_frozen_at_frames": norm_frozen_at,
         "steps_per_s": frames / (clock["collect"] + clock["train"]), "wall_s": time.perf_counter() - t_start,
         "collect_s": clock["collect"], "train_s": clock["train"], "eval_s": clock["eval"],
         "s_per_1k_steps": 1000 * (clock["collect"] + clock["train"]) / frames,
