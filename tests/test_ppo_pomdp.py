@@ -209,6 +209,7 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         (["--env-id", "no_such_module:Thing-v0"], "no_such_module"),
         (["--env", "swingup", "--hide", "0"], "--hide"),
         (["--gamma", "1.5"], "--gamma"),
+        (["--norm-freeze", "0"], "--norm-freeze"), (["--norm-freeze", "1.5"], "--norm-freeze"),
         (["--seeds", "2-1"], "--seeds"),
     ]
     for argv, needle in cases:
@@ -217,6 +218,29 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         assert exc.value.code == 2, argv
         assert needle in capsys.readouterr().err, argv
         assert not out.exists()
+
+
+def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_path, monkeypatch):
+    """--norm-freeze 0.5: the first of two batches updates VecNorm's statistics, the second does not;
+    by default (1) they update to the end, as sb3's VecNormalize."""
+    norms = []
+    make_env = ppo.make_env
+
+    def recording(args, seed):
+        env, norm = make_env(args, seed)
+        norms.append(norm)
+        return env, norm
+
+    monkeypatch.setattr(ppo, "make_env", recording)
+    for extra in (["--norm-freeze", "0.5"], []):
+        assert ppo.main(["--seeds", "0", "--out", str(tmp_path / str(len(extra)))] + TINY + extra) == 0
+    frozen, default = (json.loads((tmp_path / n / "ctrnn" / "seed0" / "metrics.json").read_text()) for n in ("2", "0"))
+    assert frozen["norm_frozen_at_frames"] == 200 and frozen["settings"]["norm_freeze"] == 0.5
+    assert default["norm_frozen_at_frames"] is None and default["settings"]["norm_freeze"] == 1.0
+    counts = [int(norm._count["observation"]) for norm in norms]
+    # the frozen run counted the first batch's 200 steps (and its resets' observations); the default both batches'
+    assert norms[0].frozen and not norms[1].frozen
+    assert 200 <= counts[0] < 250 and 400 <= counts[1] < 450
 
 
 def test_module_env_id(tmp_path, monkeypatch):
