@@ -221,8 +221,8 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
 
 
 def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_path, monkeypatch):
-    """--norm-freeze 0.5: the first of two batches updates VecNorm's statistics, the second does not;
-    by default (1) they update to the end, as sb3's VecNormalize."""
+    """Pendulum's default (0.5): the first of two batches updates VecNorm's statistics, the second does not;
+    with --norm-freeze 1 (the other tasks' default, sb3's VecNormalize) they update to the end."""
     norms = []
     make_env = ppo.make_env
 
@@ -232,15 +232,16 @@ def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_pat
         return env, norm
 
     monkeypatch.setattr(ppo, "make_env", recording)
-    for extra in (["--norm-freeze", "0.5"], []):
+    for extra in ([], ["--norm-freeze", "1"]):
         assert ppo.main(["--seeds", "0", "--out", str(tmp_path / str(len(extra)))] + TINY + extra) == 0
-    frozen, default = (json.loads((tmp_path / n / "ctrnn" / "seed0" / "metrics.json").read_text()) for n in ("2", "0"))
+    frozen, default = (json.loads((tmp_path / n / "ctrnn" / "seed0" / "metrics.json").read_text()) for n in ("0", "2"))
     assert frozen["norm_frozen_at_frames"] == 200 and frozen["settings"]["norm_freeze"] == 0.5
     assert default["norm_frozen_at_frames"] is None and default["settings"]["norm_freeze"] == 1.0
     counts = [int(norm._count["observation"]) for norm in norms]
-    # the frozen run counted the first batch's 200 steps (and its resets' observations); the default both batches'
+    # the frozen run counted the first batch's 200 steps (and its resets' observations), the other both batches'
     assert norms[0].frozen and not norms[1].frozen
     assert 200 <= counts[0] < 250 and 400 <= counts[1] < 450
+    assert ppo.parse_args(["--env-id", "CartPole-v1"]).norm_freeze == 1.0
 
 
 def test_module_env_id(tmp_path, monkeypatch):
