@@ -4,7 +4,8 @@ Only the memory differs between the cores; the rest is rl-baselines3-zoo's
 ``ppo_lstm`` recipe (the settings sb3-contrib's ``RecurrentPPO`` reaches its
 benchmark with), written with TorchRL's pieces::
 
-    env: the task (``make_task_env``, entries hidden) -> VecNormV2 on the observation
+    env: the task (``make_task_env``, entries hidden) -> VecNormV2 on the observation (its statistics
+         frozen after ``--norm-freeze`` of the budget: Pendulum's half)
          -> DiscountedReturnScaling of the reward -> the cores' primers (+ the gSDE noise)
     Collector (num_envs x steps; the actor and the critic's core run, so every step stores both
     cores' states) -> GAE on the whole collected sequences (recurrent mode)
