@@ -234,9 +234,9 @@ def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_pat
     monkeypatch.setattr(ppo, "make_env", recording)
     for extra in ([], ["--norm-freeze", "1"]):
         assert ppo.main(["--seeds", "0", "--out", str(tmp_path / str(len(extra)))] + TINY + extra) == 0
-    frozen, default = (json.loads((tmp_path / n / "ctrnn" / "seed0" / "metrics.json").read_text()) for n in ("0", "2"))
+    frozen, updating = (json.loads((tmp_path / n / "ctrnn" / "seed0" / "metrics.json").read_text()) for n in ("0", "2"))
     assert frozen["norm_frozen_at_frames"] == 200 and frozen["settings"]["norm_freeze"] == 0.5
-    assert default["norm_frozen_at_frames"] is None and default["settings"]["norm_freeze"] == 1.0
+    assert updating["norm_frozen_at_frames"] is None and updating["settings"]["norm_freeze"] == 1.0
     counts = [int(norm._count["observation"]) for norm in norms]
     # the frozen run counted the first batch's 200 steps (and its resets' observations), the other both batches'
     assert norms[0].frozen and not norms[1].frozen
