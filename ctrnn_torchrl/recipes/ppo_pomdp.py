@@ -333,7 +333,7 @@ def train(args, kind: str, seed: int, out: Path) -> dict:
         for group in optim.param_groups:
             group["lr"] = args.lr * (progress if args.lr_schedule == "linear" else 1.0)
         loss_fn.clip_epsilon.fill_(args.clip * (progress if args.clip_schedule == "linear" else 1.0))
-        if obs_norm is not None and not obs_norm.frozen and frames >= args.norm_freeze * args.frames and progress > 0:
+        if obs_norm is not None and args.norm_freeze < 1 and not obs_norm.frozen and frames >= args.norm_freeze * args.frames:
             obs_norm.freeze()  # the later batches are collected, trained on and evaluated with these statistics
             norm_frozen_at = frames
         stats = []
