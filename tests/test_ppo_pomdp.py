@@ -158,6 +158,8 @@ def test_the_task_tables_ctrnn_tau_and_set_over_it():
     assert ppo.parse_args(["--env-id", "CartPole-v1", "--set", "tau=3"]).ctrnn["tau"] == 3.0
     pendulum = ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn
     assert pendulum["tau"] == 2.0 and pendulum["centred"]  # Pendulum's CTRNN: one tau, its features centred
+    assert pendulum["psi"] == 8.0 and ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["psi"] == 4.0  # Pendulum's psi 8
+    assert ppo.parse_args(["--env-id", "Pendulum-v1", "--set", "psi=4"]).ctrnn["psi"] == 4.0
     assert not ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["centred"]
     assert not ppo.parse_args(["--env-id", "Pendulum-v1", "--set", "centred=False"]).ctrnn["centred"]
 

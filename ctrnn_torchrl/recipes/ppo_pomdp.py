@@ -74,11 +74,12 @@ TASK_DEFAULTS = {
         # norm_freeze 0.5, not sb3's 1 (VecNormalize updates to the end): the observation's statistics still
         # moved under a policy whose rate had decayed, and the last evaluations dipped (CTRNN on tuning seeds
         # 5-9: -175.8 +- 6.9 frozen at half the budget, -196.2 +- 24.3 not); ctrnn: its features centred (as
-        # MountainCar's), above uncentred on 4 of 5 tuning seeds 5-9 (mean +14)
+        # MountainCar's), above uncentred on 4 of 5 tuning seeds 5-9 (mean +14); psi 8, not 4: under the freeze
+        # on tuning seeds 5-9 -165.7 +- 3.1 against -175.8 +- 6.9, ahead on 5 of 5 (psi 12 level, 2 and tau 1 or 4 behind)
         num_envs=4, steps=1024, batch_size=128, seq_len=128, epochs=10, gamma=0.9, lmbda=0.95, lr=1e-3,
         lr_schedule="linear", clip=0.2, clip_schedule="constant", ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
         gsde=4, log_std_init=0.0, norm_obs=True, norm_reward=True, hidden=64, head=64, activation="relu",
-        norm_freeze=0.5, ctrnn=dict(centred=True)),
+        norm_freeze=0.5, ctrnn=dict(centred=True, psi=8.0)),
     "CartPole-v1": dict(  # CartPoleNoVel-v1; ctrnn: the CTRNN's tau spread log-evenly over 1.5-10 steps, one
         # per unit (not rl-zoo's: the CTRNN's own), which did better than one tau of 2 on tuning seeds 5-7
         num_envs=8, steps=32, batch_size=256, seq_len=32, epochs=20, gamma=0.98, lmbda=0.8, lr=1e-3,
