@@ -51,6 +51,7 @@ def test_the_peer_writes_the_fields_the_report_reads_beside_the_recipe(tmp_path)
     m = json.loads((tmp_path / peers.CORE / "seed0" / "metrics.json").read_text())
     assert m["core"] == peers.CORE and m["task"] == "CartPole-v1" and m["hidden"] == [1, 3] and m["frames"] == 256
     assert m["final_eval_return"] == m["evals"][-1]["return_mean"] and m["final_eval_episodes"] == 2
+    assert len(m["evals"][-1]["returns"]) == 2  # each episode's, as the recipe's
     assert 1 <= m["final_eval_return"] <= 500 and m["steps_per_s"] > 0 and m["core_parameters"] > 0
     assert ppo.main(["--env-id", "CartPole-v1", "--core", "gru", "--num-envs", "2", "--steps", "64", "--batch-size", "64",
                      "--seq-len", "32", "--frames", "128", "--epochs", "1", "--evals", "1", "--eval-episodes", "2",

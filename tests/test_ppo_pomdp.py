@@ -26,6 +26,9 @@ def _check_run(out: Path, cores, seeds, frames=400):
             assert [e["frames"] for e in m["evals"]] == [frames // 2, frames]
             assert m["final_eval_return"] == m["evals"][-1]["return_mean"]
             assert all(math.isfinite(e["return_mean"]) and e["return_std"] >= 0 for e in m["evals"])
+            # each episode's return, in the order of the starts, so a low mean can be traced to its starts
+            assert all(len(e["returns"]) == m["final_eval_episodes"] for e in m["evals"])
+            assert m["final_eval_return"] == pytest.approx(sum(m["evals"][-1]["returns"]) / m["final_eval_episodes"])
             assert m["steps_per_s"] > 0 and m["wall_s"] > 0 and m["core_parameters"] > 0
             assert list((out / core / f"seed{seed}" / "logs").rglob("loss_objective.csv"))
     summary = (out / "summary.md").read_text()

@@ -2,7 +2,7 @@
 
 Each run is a folder ``OUT/<core>/seed<N>/`` with a ``metrics.json`` that holds
 at least ``core``, ``seed``, ``task``, ``hidden``, ``frames``,
-``final_eval_return``, ``evals`` (``[{"frames", "return_mean", "return_std"}]``),
+``final_eval_return``, ``evals`` (``[{"frames", "return_mean", "return_std"}]``; the recipes also keep each episode's ``"returns"``),
 ``steps_per_s`` and ``core_parameters`` (swing-up runs: also
 ``first_balance_trials``, and ``robust_balance`` where the 20 s test ran). :func:`report` reads them all, whichever command
 wrote them, and writes ``OUT/summary.md`` and ``OUT/learning_curve.png``.

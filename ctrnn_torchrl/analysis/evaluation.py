@@ -56,8 +56,19 @@ def evaluate_episodes(env: EnvBase, policy: Callable, steps: int, *, swingup: bo
 
 
 def summarize_returns(frames: int, returns: list[float]) -> dict:
-    """One evaluation point as ``metrics.json`` holds it: ``{"frames", "return_mean", "return_std"}`` (population std)."""
-    return {"frames": int(frames), "return_mean": statistics.fmean(returns), "return_std": statistics.pstdev(returns)}
+    """One evaluation point as ``metrics.json`` holds it: ``{"frames", "return_mean", "return_std", "returns"}``.
+
+    ``return_std`` is the population std; ``"returns"`` the episodes' own, in
+    the order of their starts (episode ``j`` from ``reset(seed=EVAL_SEED + j)``), so
+    that a run's low mean can be traced to the starts it fails.
+
+    Example:
+        >>> summarize_returns(1024, [-130.0, -150.0, -1490.0])
+        {'frames': 1024, 'return_mean': -590.0, 'return_std': 636.448..., 'returns': [-130.0, -150.0, -1490.0]}
+    """
+    returns = [float(r) for r in returns]
+    return {"frames": int(frames), "return_mean": statistics.fmean(returns), "return_std": statistics.pstdev(returns),
+            "returns": returns}
 
 
 def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transforms=(),
