@@ -232,7 +232,42 @@ def test_trials_cut_short_are_replayed_whole_and_padded():
     lengths = {0.0: 120, 1.0: 50, 2.0: 120, 3.0: 30}
     assert mask.sum(-1).tolist() == [lengths[f] for f in first.tolist()]
     short = first == 1.0
-    assert sample["next", "terminated"][short, 49].all() and not sample["observation"][short, 50:].any()  # padding: zeros
+    assert sample["next", "terminated"][short, 49].all() and not mask[short, 50:].any()  # the padding out of the mask
+    real = sample["observation"][short][mask[short]].reshape(-1, 50, 1)
+    assert torch.equal(real, buffer[:].get("observation")[120:170].expand(len(real), 50, 1))  # the whole trial, in order
+
+
+@pytest.mark.skipif(not sac.BATCH_TIME, reason="torchrl 0.14's sampler has one layout, flat")
+@pytest.mark.filterwarnings("ignore:SliceSampler returned a short flat batch")
+def test_the_samplers_padded_layout_gives_the_losses_of_pad_slices():
+    # torchrl >= 0.15 pads a short slice by its last step repeated, pad_slices (torchrl 0.14) by zeros:
+    # the same slices, the same losses
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers.samplers import SliceSampler
+
+    args = sac.parse_args(TINY + ["--core", "ctrnn", "--slices", "8", "--slice-len", "32", "--burn-in", "4"])
+    _, loss, _ = _slices("ctrnn", burn_in=4, S=8, L=32)
+    data = _trials([120, 20, 120, 7, 60])
+    flat = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=256,
+                                  sampler=SliceSampler(slice_len=32, end_key=("next", "done"), strict_length=False))
+    batch_time = sac.make_buffer(args)
+    flat.extend(data)
+    batch_time.extend(data)
+    padded = 0
+    for seed in range(4):
+        torch.manual_seed(seed)
+        a = pad_slices(flat.sample(), 8, 32)
+        torch.manual_seed(seed)
+        b = sac.sample_slices(batch_time, args)
+        padded += int((~b["collector", "mask"]).any())
+        assert torch.equal(a["collector", "mask"], b["collector", "mask"])
+        torch.manual_seed(3)
+        la = loss(a)
+        torch.manual_seed(3)
+        lb = loss(b)
+        for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+            assert torch.equal(la[key], lb[key]), key
+    assert padded
 
 
 def test_the_loss_reads_the_real_steps_of_padded_slices_only():

@@ -1,4 +1,7 @@
-"""Slices of trajectories from a :class:`~torchrl.data.SliceSampler` as a padded batch ``[S, L]`` with a mask."""
+"""Slices of trajectories from a :class:`~torchrl.data.SliceSampler`'s flat layout as a padded batch ``[S, L]`` with a mask.
+
+torchrl >= 0.15's sampler does this itself (``output_layout="batch_time"``); this is for 0.14.
+"""
 from __future__ import annotations
 
 import torch

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import inspect
 import json
 import math
 import sys
@@ -283,6 +284,11 @@ def primers(module) -> list:
 # ----------------------------------------------------------------------------- training
 
 
+#: TorchRL >= 0.15's SliceSampler gives its slices as ``[S, L]``, short ones padded and masked
+#: (``output_layout="batch_time"``); on 0.14 :func:`~ctrnn_torchrl.data.pad_slices` does it (the same losses).
+BATCH_TIME = "output_layout" in inspect.signature(SliceSampler.__init__).parameters
+
+
 def make_buffer(args) -> TensorDictReplayBuffer:
     """The replay of the collected steps in order; a sample is ``--slices`` slices of ``--slice-len`` steps within a trial.
 
@@ -290,16 +296,22 @@ def make_buffer(args) -> TensorDictReplayBuffer:
     (``("next", "done")``), draws slices within one and marks each slice's first
     step ``"is_init"``; a trial shorter than ``--slice-len`` (cut short by a
     termination: the swing-up's over-rotation) is drawn whole
-    (``strict_length=False``), and :func:`sample_slices` pads it.
+    (``strict_length=False``) and padded: by the sampler's ``output_layout="batch_time"``
+    (torchrl >= 0.15), else by :func:`sample_slices`.
     """
-    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=False)
+    layout = {"output_layout": "batch_time"} if BATCH_TIME else {}
+    sampler = SliceSampler(slice_len=args.slice_len, end_key=("next", "done"), strict_length=False, **layout)
     return TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer), sampler=sampler,
                                   batch_size=args.slices * args.slice_len)
 
 
 def sample_slices(buffer: TensorDictReplayBuffer, args) -> TensorDictBase:
     """A batch ``[--slices, --slice-len]`` of slices from ``buffer``, short ones padded, ``("collector", "mask")`` on the real steps."""
-    return pad_slices(buffer.sample(), args.slices, args.slice_len)
+    sample = buffer.sample()
+    if sample.ndim == 1:  # the flat layout of torchrl 0.14's sampler
+        return pad_slices(sample, args.slices, args.slice_len)
+    sample.names = None  # the sampler names the time dim; the loss slices and masks it by position
+    return sample
 
 
 def update(loss_fn, optims, updater, batch) -> dict:
