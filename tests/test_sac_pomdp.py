@@ -9,6 +9,7 @@ from ctrnn_torchrl.analysis.animation import write_swingup_gif
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
 from ctrnn_torchrl.data import pad_slices
 from ctrnn_torchrl.modules import load_policy
+from ctrnn_torchrl.modules.cores import CTRNN_DEFAULTS
 from ctrnn_torchrl.envs.pomdp import make_task_env
 from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss
 from ctrnn_torchrl.recipes import sac_pomdp as sac
@@ -399,3 +400,13 @@ def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monk
     assert sac.parse_args(["--env", "swingup"]).keep and not sac.parse_args(["--env-id", "Pendulum-v1"]).keep
     with pytest.raises(SystemExit):
         sac.parse_args(["--env-id", "Pendulum-v1", "--keep"])
+
+
+def test_the_swingups_ctrnn_centres_its_features_unless_set_otherwise():
+    assert sac.parse_args(["--env", "swingup"]).ctrnn["centred"]  # the task's default
+    assert not sac.parse_args(["--env", "swingup", "--set", "centred=False"]).ctrnn["centred"]  # --set overrides it
+    assert sac.parse_args(["--env", "swingup", "--set", "tau=3"]).ctrnn == {**CTRNN_DEFAULTS, "centred": True, "tau": 3.0}
+    assert not sac.parse_args(["--env-id", "Pendulum-v1"]).ctrnn["centred"]  # elsewhere CTRNN_DEFAULTS'
+    args = sac.parse_args(["--env", "swingup", "--hidden", "8", "--head", "16"])
+    agent = sac.make_agent("ctrnn", args, make_task_env("swingup", 1, seed=0, radians=True))
+    assert agent["actor_core"].centred and agent["critic_core"].centred and agent["spec"]["ctrnn"]["centred"]

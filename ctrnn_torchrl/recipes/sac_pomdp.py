@@ -82,10 +82,13 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 #: keep (the swing-up's; sb3 saves the final policy): every run that balanced lost it again before its end,
 #: so after each balanced check the 20 s test runs, and policy.pt is the last policy that passed it when the
 #: final one fails it, as the package's own learner undoes the updates that lose a balance.
+#: ctrnn (the CTRNN's settings over CTRNN_DEFAULTS; --set overrides them): the swing-up's features centred,
+#: as PPO's Pendulum and MountainCar CTRNNs: chosen on seed 0 (above the uncentred run at every evaluation
+#: from trial 200 to 400), then measured once on fresh seeds 5-9 (docs/sac_pomdp.md).
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
-                  radians=True, explore_correlation=5.0, keep=True),
+                  radians=True, explore_correlation=5.0, keep=True, ctrnn=dict(centred=True)),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
                         explore_correlation=0.0, keep=False),
@@ -178,8 +181,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             args.hide = check_hide(args.task, hide)
         except ValueError as err:
             parser.error(f"--{'hide' if str(err).startswith('hide') else 'env-id'}: {err}")
-    for name, value in TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS).items():
-        if getattr(args, name) is None:
+    defaults = TASK_DEFAULTS.get(args.task, GENERIC_DEFAULTS)
+    for name, value in defaults.items():
+        if name != "ctrnn" and getattr(args, name) is None:
             setattr(args, name, value)
     args.radians = bool(args.radians)
     for name in ("frames", "hidden", "head", "frames_per_batch", "slices", "slice_len", "buffer", "eval_every",
@@ -204,7 +208,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--last-action needs torchrl >= 0.15 (torchrl.envs.transforms.LastAction); "
                      f"torchrl {torchrl.__version__} is installed")
     try:
-        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden)
+        args.ctrnn = parse_ctrnn_settings(args.set, args.hidden, defaults.get("ctrnn"))
     except ValueError as err:
         parser.error(f"--set: {err}")
     return args
