@@ -314,7 +314,6 @@ def sample_slices(buffer: TensorDictReplayBuffer, args) -> TensorDictBase:
     sample = buffer.sample()
     if sample.ndim == 1:  # the flat layout of torchrl 0.14's sampler
         return pad_slices(sample, args.slices, args.slice_len)
-    sample.names = None  # the sampler names the time dim; the loss slices and masks it by position
     return sample
 
 
