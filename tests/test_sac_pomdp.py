@@ -402,11 +402,14 @@ def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monk
         sac.parse_args(["--env-id", "Pendulum-v1", "--keep"])
 
 
-def test_the_swingups_ctrnn_centres_its_features_unless_set_otherwise():
+def test_the_swingups_and_pendulums_ctrnn_centres_its_features_unless_set_otherwise():
     assert sac.parse_args(["--env", "swingup"]).ctrnn["centred"]  # the task's default
     assert not sac.parse_args(["--env", "swingup", "--set", "centred=False"]).ctrnn["centred"]  # --set overrides it
     assert sac.parse_args(["--env", "swingup", "--set", "tau=3"]).ctrnn == {**CTRNN_DEFAULTS, "centred": True, "tau": 3.0}
-    assert not sac.parse_args(["--env-id", "Pendulum-v1"]).ctrnn["centred"]  # elsewhere CTRNN_DEFAULTS'
+    pendulum = sac.parse_args(["--env-id", "Pendulum-v1"])  # Pendulum's own: the PPO recipe's CTRNN, gamma 0.9
+    assert pendulum.ctrnn == {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0} and pendulum.gamma == 0.9
+    assert sac.parse_args(["--env-id", "Pendulum-v1", "--gamma", "0.99", "--set", "psi=4"]).gamma == 0.99
+    assert not sac.parse_args(["--env-id", "MountainCarContinuous-v0"]).ctrnn["centred"]  # elsewhere CTRNN_DEFAULTS'
     args = sac.parse_args(["--env", "swingup", "--hidden", "8", "--head", "16"])
     agent = sac.make_agent("ctrnn", args, make_task_env("swingup", 1, seed=0, radians=True))
     assert agent["actor_core"].centred and agent["critic_core"].centred and agent["spec"]["ctrnn"]["centred"]
