@@ -408,7 +408,8 @@ def test_the_swingups_and_pendulums_ctrnn_centres_its_features_unless_set_otherw
     assert sac.parse_args(["--env", "swingup", "--set", "tau=3"]).ctrnn == {**CTRNN_DEFAULTS, "centred": True, "tau": 3.0}
     pendulum = sac.parse_args(["--env-id", "Pendulum-v1"])  # Pendulum's own: the PPO recipe's CTRNN, gamma 0.9
     assert pendulum.ctrnn == {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0} and pendulum.gamma == 0.9
-    assert sac.parse_args(["--env-id", "Pendulum-v1", "--gamma", "0.99", "--set", "psi=4"]).gamma == 0.99
+    overridden = sac.parse_args(["--env-id", "Pendulum-v1", "--gamma", "0.99", "--set", "psi=4"])  # flags win
+    assert overridden.gamma == 0.99 and overridden.ctrnn == {**CTRNN_DEFAULTS, "centred": True, "psi": 4.0}
     assert not sac.parse_args(["--env-id", "MountainCarContinuous-v0"]).ctrnn["centred"]  # elsewhere CTRNN_DEFAULTS'
     args = sac.parse_args(["--env", "swingup", "--hidden", "8", "--head", "16"])
     agent = sac.make_agent("ctrnn", args, make_task_env("swingup", 1, seed=0, radians=True))
