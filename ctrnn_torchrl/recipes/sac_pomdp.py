@@ -67,6 +67,7 @@ from ..modules.cores import KINDS, SET_HELP, core_parameters, make_core, parse_c
 from ..modules.exploration import OUTanhNormalSample
 from ..modules.policy import save_agent_policy
 from ..objectives.recurrent_sac import RecurrentSACLoss
+from .ppo_pomdp import TASK_DEFAULTS as PPO_DEFAULTS
 
 __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "sb3_target_entropy", "train"]
 
@@ -95,7 +96,7 @@ TASK_DEFAULTS = {
                   radians=True, explore_correlation=5.0, keep=True, ctrnn=dict(centred=True)),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.9, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
-                        explore_correlation=0.0, keep=False, ctrnn=dict(centred=True, psi=8.0)),
+                        explore_correlation=0.0, keep=False, ctrnn=dict(PPO_DEFAULTS["Pendulum-v1"]["ctrnn"])),
 }
 GENERIC_DEFAULTS = dict(frames_per_batch=200, init_random_frames=5000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.99, tau=0.005, buffer=500_000, hidden=64, head=256, eval_every=10_000,
