@@ -405,7 +405,9 @@ def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monk
 def test_the_swingups_and_pendulums_ctrnn_centres_its_features_unless_set_otherwise():
     assert sac.parse_args(["--env", "swingup"]).ctrnn["centred"]  # the task's default
     assert not sac.parse_args(["--env", "swingup", "--set", "centred=False"]).ctrnn["centred"]  # --set overrides it
-    assert sac.parse_args(["--env", "swingup", "--set", "tau=3"]).ctrnn == {**CTRNN_DEFAULTS, "centred": True, "tau": 3.0}
+    swingup = {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0}  # the swing-up's own
+    assert sac.parse_args(["--env", "swingup", "--set", "tau=3"]).ctrnn == {**swingup, "tau": 3.0}
+    assert sac.parse_args(["--env", "swingup", "--set", "psi=4"]).ctrnn == {**swingup, "psi": 4.0}
     pendulum = sac.parse_args(["--env-id", "Pendulum-v1"])  # Pendulum's own: the PPO recipe's CTRNN, gamma 0.9
     assert pendulum.ctrnn == {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0} and pendulum.gamma == 0.9
     overridden = sac.parse_args(["--env-id", "Pendulum-v1", "--gamma", "0.99", "--set", "psi=4"])  # flags win

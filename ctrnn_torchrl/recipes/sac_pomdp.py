@@ -85,7 +85,9 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 #: final one fails it, as the package's own learner undoes the updates that lose a balance.
 #: ctrnn (the CTRNN's settings over CTRNN_DEFAULTS; --set overrides them): the swing-up's features centred,
 #: as PPO's Pendulum and MountainCar CTRNNs: chosen on seed 0 (above the uncentred run at every evaluation
-#: from trial 200 to 400), then measured once on fresh seeds 5-9 (docs/sac_pomdp.md).
+#: from trial 200 to 400), measured once on seeds 5-9; and psi 8, not 4 (as PPO's Pendulum CTRNN): on seeds 6
+#: and 8 of that block, to 300 trials, seed 6 balanced at trial 217 (psi 4: none in 500) and seed 8 was ahead
+#: to trial 240, level at 280; then measured once on fresh seeds 10-14 (docs/sac_pomdp.md).
 #: Pendulum-v1: gamma 0.9 (the peer's, rl-zoo's PendulumNoVel RecurrentPPO, and pomdp-baselines' recurrent SAC
 #: on Pendulum-V), not sb3's SAC default 0.99, and the CTRNN as the PPO recipe's Pendulum one (centred, psi 8):
 #: at 0.99 seeds 0-1 ended at -599 and -323 after 50k frames; tuned on seeds 5-6, measured once on fresh
@@ -93,7 +95,7 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 TASK_DEFAULTS = {
     SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, slices=8, slice_len=32, burn_in=8, utd=1.0,
                   lr=3e-4, gamma=0.99, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=4800,
-                  radians=True, explore_correlation=5.0, keep=True, ctrnn=dict(centred=True)),
+                  radians=True, explore_correlation=5.0, keep=True, ctrnn=dict(centred=True, psi=8.0)),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, slices=8, slice_len=32, burn_in=8, utd=1.0,
                         lr=3e-4, gamma=0.9, tau=0.005, buffer=200_000, hidden=64, head=256, eval_every=5000,
                         explore_correlation=0.0, keep=False, ctrnn=dict(PPO_DEFAULTS["Pendulum-v1"]["ctrnn"])),
