@@ -87,7 +87,8 @@ __all__ = ["TASK_DEFAULTS", "build_parser", "main", "make_loss", "parse_args", "
 #: as PPO's Pendulum and MountainCar CTRNNs: chosen on seed 0 (above the uncentred run at every evaluation
 #: from trial 200 to 400), measured once on seeds 5-9; and psi 8, not 4 (as PPO's Pendulum CTRNN): on seeds 6
 #: and 8 of that block, to 300 trials, seed 6 balanced at trial 217 (psi 4: none in 500) and seed 8 was ahead
-#: to trial 240, level at 280; then measured once on fresh seeds 10-14 (docs/sac_pomdp.md).
+#: to trial 240, level at 280; then measured once on fresh seeds 10-14: 3 of 5 balanced by trial 500 (221, 454,
+#: 492), a fourth at 503 (docs/sac_pomdp.md).
 #: Pendulum-v1: gamma 0.9 (the peer's, rl-zoo's PendulumNoVel RecurrentPPO, and pomdp-baselines' recurrent SAC
 #: on Pendulum-V), not sb3's SAC default 0.99, and the CTRNN as the PPO recipe's Pendulum one (centred, psi 8):
 #: at 0.99 seeds 0-1 ended at -599 and -323 after 50k frames; tuned on seeds 5-6, measured once on fresh
