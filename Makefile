@@ -37,8 +37,9 @@ $(VENV)/.installed-ray: $(STAMP)
 	$(PY) -m pip install -q -e ".[test,ray,peers]"
 	touch $@
 
+# CTRNN_TORCHRL_REQUIRE_NATIVE=1: a failed build of the native kernels fails the suite (tests/conftest.py)
 test: $(VENV)/.installed-ray
-	$(PY) -m pytest
+	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(PY) -m pytest
 
 $(OLDEST_STAMP): pyproject.toml ctrnn_torchrl/_version.py
 	test -x $(OLDEST_PY) || $(PYTHON) -m venv $(OLDEST)
@@ -50,7 +51,7 @@ $(OLDEST_STAMP): pyproject.toml ctrnn_torchrl/_version.py
 # the suite without its slow tests (tests/conftest.py names them), on the oldest pair
 test-oldest: $(OLDEST_STAMP)
 	$(OLDEST_PY) -c "import torch, torchrl, tensordict; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'tensordict', tensordict.__version__)"
-	$(OLDEST_PY) -m pytest -m "not slow"
+	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(OLDEST_PY) -m pytest -m "not slow"
 
 clean:
 	rm -rf $(VENV) $(OLDEST) runs

@@ -29,7 +29,6 @@ observation (a zeroed entry carries nothing either way).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -40,7 +39,8 @@ if str(ROOT) not in sys.path:
 
 from ctrnn_torchrl.analysis.evaluation import EVAL_EPISODES, EVAL_SEED, summarize_returns  # noqa: E402
 from ctrnn_torchrl.envs import gym_spec  # noqa: E402
-from ctrnn_torchrl.learners.cli import parse_ints  # noqa: E402
+from ctrnn_torchrl.lifecycle import write_json  # noqa: E402
+from ctrnn_torchrl.lifecycle.cli import parse_ints  # noqa: E402
 
 #: The core name the peer's rows carry in ``metrics.json`` and the report.
 CORE = "sb3_lstm"
@@ -233,7 +233,7 @@ def train(args, seed: int, out: Path) -> dict:
                      "evals": args.evals},
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_json(out / "metrics.json", metrics, what="metrics")  # strict JSON, atomically, as the recipes write theirs
     return metrics
 
 

@@ -199,7 +199,13 @@ def _same(a, b) -> bool:
 def compare(before: str, after: str, allow=()) -> int:
     """Every entry of ``before`` against ``after``; ``allow``: regular expressions of entries that may be absent
     from ``after`` or differ (e.g. the config entries of a deleted field), each reported by count."""
-    a, b = torch.load(before, weights_only=False), torch.load(after, weights_only=False)
+    from ctrnn_torchrl.lifecycle import UnsafeFile, load_file
+
+    try:  # weights_only: a record is tensors and plain values; one that would run code is refused
+        a, b = load_file(before, what="record"), load_file(after, what="record")
+    except (UnsafeFile, ValueError) as err:
+        print(f"regression.py: error: {err}", file=sys.stderr)
+        return 2
     patterns = [re.compile(p) for p in allow]
     allowed = {k for k in a if any(p.search(k) for p in patterns)}
     only_a = sorted(set(a) - set(b) - allowed)

@@ -19,7 +19,6 @@ and the package's balance test (``analysis.evaluation``), every
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -30,12 +29,14 @@ if str(ROOT) not in sys.path:
 
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy, summarize_returns  # noqa: E402
 from ctrnn_torchrl.envs.pomdp import SWINGUP  # noqa: E402
-from ctrnn_torchrl.learners.cli import parse_ints  # noqa: E402
+from ctrnn_torchrl._constants import TRIAL_STEPS  # noqa: E402
+from ctrnn_torchrl.lifecycle import write_json  # noqa: E402
+from ctrnn_torchrl.lifecycle.cli import parse_ints  # noqa: E402
 
 #: The name the peer's rows carry in ``metrics.json`` and the report.
 CORE = "sb3_sac"
 HINT = "benchmarks/sac_peer.py needs stable-baselines3: pip install -e '.[peers]'"
-TRIAL = 120  # steps per swing-up trial
+TRIAL = TRIAL_STEPS  # steps per swing-up trial
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -111,7 +112,7 @@ def train(args, seed: int, out: Path) -> dict:
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from ctrnn_torchrl.recipes.sac_pomdp import robust_test
+    from ctrnn_torchrl.analysis.evaluation import robust_balance
 
     full = not args.angle_only
     env_kwargs = {"full_observation": full, "radians": args.radians}
@@ -157,12 +158,12 @@ def train(args, seed: int, out: Path) -> dict:
         "first_balance_steps": first["frames"],
         "first_balance_trial": None if first["frames"] is None else first["frames"] // TRIAL,
         "first_balance_wall_s": first["wall_s"],
-        "robust_balance": robust_test(policy, **env_kwargs), "balance_checks": balances,
+        "robust_balance": robust_balance(policy, **env_kwargs), "balance_checks": balances,
         "settings": {"source": "stable-baselines3 SAC defaults", "radians": args.radians, "env": SWINGUP},
     }
     metrics["first_balance_trials"] = metrics["first_balance_trial"]
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_json(out / "metrics.json", metrics, what="metrics")  # strict JSON, atomically, as the recipes write theirs
     return metrics
 
 

@@ -1,7 +1,7 @@
 """Where recurrent SAC's time goes: one update and one collected step, per core and head size, on one thread.
 
-Builds the recipe's agent and loss (``recipes/sac_pomdp.py``: ``make_agent``,
-``make_loss``, ``make_buffer``, ``sample_slices``, ``update``) on the swing-up, fills the replay
+Builds the recipe's agent (``SACAgent`` of ``ctrnn_torchrl/recipes/sac_pomdp.py``: its networks,
+loss, optimisers and replay; ``sample``, ``step``) on the swing-up, fills the replay
 with random trials, then times ``--updates`` updates (sampling included) and a
 trial of collection per configuration, and prints each one's milliseconds, the
 steps per second it gives at ``--utd`` updates per step, and its ratio to the
@@ -23,23 +23,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl.collectors import Collector  # noqa: E402
 
-from ctrnn_torchrl.envs.pomdp import make_task_env  # noqa: E402
+from ctrnn_torchrl.agents import plan  # noqa: E402
 from ctrnn_torchrl.recipes import sac_pomdp as sac  # noqa: E402
 
 
 def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
     """Milliseconds per update (sampling included) and per collected step of one configuration."""
     argv = ["--env", "swingup", "--core", kind, "--head", str(head)] + (["--full-observation"] if kind == "mlp" else []) + extra
-    args = sac.parse_args(argv)
+    p = plan(sac.SACAgent, [*argv, "--out", "/tmp/ctrnn-torchrl-never"])
     torch.manual_seed(0)
-    env = make_task_env(args.task, 1, seed=0, full_observation=args.full_observation, radians=args.radians)
-    agent = sac.make_agent(kind, args, env)
-    for p in sac.primers(agent["policy"]):
-        env.append_transform(p)
-    parts = sac.make_loss(kind, args, agent, env.action_spec_unbatched)  # the recipe's loss, targets and optimizers
-    loss, updater, optims = parts["loss"], parts["updater"], parts["optims"]
-    buffer = sac.make_buffer(args)
-    collector = Collector(env, agent["policy"], frames_per_batch=120, total_frames=1200)
+    agent = sac.SACAgent(p.config, p.task, kind, p.settings[kind], p.units[kind], 0, torch.device("cpu"))
+    buffer = agent.buffer
+    collector = Collector(agent.collector.env, agent.policy, frames_per_batch=120, total_frames=1200)
     t0, steps = time.perf_counter(), 0
     for i, batch in enumerate(collector):
         if i == 1:  # the first trial builds the collector: time the other nine
@@ -49,10 +44,10 @@ def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
     collect_ms = 1e3 * (time.perf_counter() - t0) / steps
     collector.shutdown()
     for _ in range(3):  # warm-up
-        sac.update(loss, optims, updater, sac.sample_slices(buffer, args))
+        agent.step(agent.sample())
     t0 = time.perf_counter()
     for _ in range(updates):
-        sac.update(loss, optims, updater, sac.sample_slices(buffer, args))
+        agent.step(agent.sample())
     return {"update_ms": 1e3 * (time.perf_counter() - t0) / updates, "collect_ms": collect_ms}
 
 
@@ -62,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="CORE:HEAD_UNITS each (default: the four kinds at the recipe's 256)")
     p.add_argument("--updates", type=int, default=30, help="timed updates per configuration (default 30)")
     p.add_argument("--utd", type=float, nargs="+", default=[1.0], help="updates per step to price (default 1)")
-    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more sac_pomdp flags, e.g. --slices 2 --slice-len 120")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ctrnn-sac flags, e.g. --slices 2 --slice-len 120")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     rows = []

@@ -1,6 +1,25 @@
-"""ctrnn-torchrl: the CTRNN actor-critic of Arie et al. (2007) as TorchRL components."""
-from ._version import __version__
-from .modules import *  # noqa: F401,F403
-from .modules import __all__ as _modules_all
+"""ctrnn-torchrl: the CTRNN actor-critic of Arie et al. (2007) as TorchRL components.
 
-__all__ = ["__version__", *_modules_all]
+The names below are :mod:`ctrnn_torchrl.modules`' (``from ctrnn_torchrl import CTRNNModule``),
+loaded when first used: ``import ctrnn_torchrl`` alone does not import torch.
+"""
+from ._version import __version__
+
+#: What ``from ctrnn_torchrl import *`` gives: :mod:`ctrnn_torchrl.modules`' public names.
+_MODULES_ALL = (
+    "ActorCriticHead", "CTRNNCell", "CTRNNModule", "OUTanhNormalSample", "QHead", "TrialOUNoise", "load_policy",
+    "make_core", "register_core", "save_agent_policy", "save_policy", "tanh_actor",
+)
+__all__ = ["__version__", *_MODULES_ALL]
+
+
+def __getattr__(name: str):
+    if name in _MODULES_ALL:
+        from . import modules
+
+        return getattr(modules, name)
+    raise AttributeError(f"module 'ctrnn_torchrl' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_MODULES_ALL))

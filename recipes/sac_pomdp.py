@@ -1,5 +1,5 @@
 """TorchRL's SAC with a recurrent memory (CTRNN, GRU, LSTM) on POMDPs: ``ctrnn_torchrl.recipes.sac_pomdp`` (``--help``)."""
-from ctrnn_torchrl.recipes.sac_pomdp import main
+from ctrnn_torchrl.recipes import run
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run("sac_pomdp"))

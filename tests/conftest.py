@@ -5,6 +5,10 @@ with ``CTRNN_TORCHRL_NATIVE=0``: the paths a CUDA tensor or a machine without a 
 (``_FusedScan``, the cell's loop, the loss module and ``torch.optim.Adam``, ``env.rollout``, NumPy's
 pendulum), which the native kernels replace wherever they are built. ``pytest -m torch_paths`` runs them alone.
 
+The native kernels: where they fail to build, their tests skip and the rest runs on the torch paths; with
+``CTRNN_TORCHRL_REQUIRE_NATIVE=1`` (``make test`` sets it) the suite stops at once instead, so that CI cannot
+pass on the slow paths unseen.
+
 The slow tests, marked ``slow``: ``make test`` runs every test; ``make test-oldest`` (the oldest supported
 torchrl / tensordict pair, the second leg of ``.ci/run``) only the others, ``pytest -m "not slow"``.
 Slow here: the end-to-end runs of a recipe, in a subprocess or on Ray, and the PPO and SAC recipes'
@@ -12,6 +16,7 @@ training runs (5-35 s each); the TorchRL pieces they use run in the fast tests t
 buffers, loggers, a PPO pipeline, the README). They are named here, by file or by test, so that the test
 files need no marks.
 """
+import os
 import warnings
 
 import pytest
@@ -25,10 +30,21 @@ SLOW_TESTS = {
     "test_sac_pomdp.py": {"test_each_core_runs_end_to_end_and_writes_its_files"},
     "test_peers.py": {"test_the_peer_writes_the_fields_the_report_reads_beside_the_recipe"},
     "test_package.py": {"test_the_wheel_holds_the_recipes_and_the_shipped_controller_and_installs_them"},
+    "test_agents.py": {"test_a_swingup_run_killed_and_resumed_ends_as_one_never_interrupted",
+                       "test_a_gymnasium_run_killed_and_resumed_loses_and_repeats_no_log_row",
+                       "test_a_signal_checkpoints_and_exits_leaving_no_finished_looking_outputs",
+                       "test_a_core_of_ones_own_is_one_file_and_one_registration_and_trains_both_agents"},
 }
 
 #: Docstring examples of what needs torchrl >= 0.15 (skipped on 0.14, where the code raises ImportError naming it).
 NEEDS_TORCHRL_015 = {"ctrnn_torchrl.envs.transforms.last_action_transforms"}
+
+
+def pytest_configure(config):
+    """``CTRNN_TORCHRL_REQUIRE_NATIVE=1``: no run without the native kernels (a failed build fails the suite)."""
+    if os.environ.get("CTRNN_TORCHRL_REQUIRE_NATIVE") == "1" and not _native.available():
+        raise pytest.UsageError("CTRNN_TORCHRL_REQUIRE_NATIVE=1 and the native kernels are not available (they did "
+                                "not build, or CTRNN_TORCHRL_NATIVE=0): the suite would test the torch paths only")
 
 
 def pytest_collection_modifyitems(items):

@@ -2,9 +2,10 @@
 with FAULT patched into the library from outside (the package itself has no hooks for it); in a test's own
 process, ``install(FAULT, monkeypatch.setattr)``.
 
-FAULT is one of:
+FAULT is one of (``none``: no fault, the script as it is):
 
 - ``kill-after-save:N``: SIGKILL right after the N-th run checkpoint is written (``SwingUpRun.save``);
+- ``kill-after-agent-save:N``: SIGKILL right after the N-th agent run checkpoint is written (``AgentRun._save``);
 - ``kill-at-log:NAME:STEP``: SIGKILL as learner NAME's CSV logger is about to write its row of STEP
   (the learners before it in the batch have written theirs);
 - ``kill-at-result:N``: SIGKILL the sweep's driver at Tune's N-th trial result;
@@ -28,6 +29,8 @@ def _kill() -> None:
 def install(fault: str, patch=setattr) -> None:
     """Patches FAULT in with ``patch(owner, name, value)`` (``setattr``, or pytest's ``monkeypatch.setattr``)."""
     kind, _, arg = fault.partition(":")
+    if kind == "none":
+        return
     if kind == "kill-after-save":
         from ctrnn_torchrl.learners.run import SwingUpRun
 
@@ -40,6 +43,18 @@ def install(fault: str, patch=setattr) -> None:
                 _kill()
 
         patch(SwingUpRun, "save", save)
+    elif kind == "kill-after-agent-save":
+        from ctrnn_torchrl.agents.run import AgentRun
+
+        real_agent_save, saves = AgentRun._save, [0]
+
+        def agent_save(self, *args, **kwargs):
+            real_agent_save(self, *args, **kwargs)
+            saves[0] += 1
+            if saves[0] == int(arg):
+                _kill()
+
+        patch(AgentRun, "_save", agent_save)
     elif kind == "kill-at-log":
         from torchrl.record.loggers.csv import CSVLogger
 
@@ -96,4 +111,8 @@ if __name__ == "__main__":
     fault, script, *rest = sys.argv[1:]
     install(fault)
     sys.argv = [script, *rest]
+    if script.startswith("ctrnn-"):  # a console script, by its name
+        from ctrnn_torchrl.recipes import RECIPES, run
+
+        raise SystemExit(run(RECIPES[script]))
     runpy.run_path(script, run_name="__main__")

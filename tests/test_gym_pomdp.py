@@ -89,7 +89,8 @@ def test_recipe_smoke(tmp_path):
 
 
 def test_recipe_cli_errors(tmp_path, capsys):
-    for argv, message in [(["--set", "no_such_field=1"], "NAME=VALUE"), (["--set", "epochs=ten"], "expected a int"),
+    for argv, message in [(["--set", "no_such_field=1"], "unknown LearnerConfig fields"),
+                          (["--set", "epochs=ten"], "epochs must be an int"), (["--set", "epochs=1", "epochs=2"], "twice"),
                           (["--set", "trials_per_update=4"], "trials_per_update=4"),
                           (["--env-id", "NoSuchTask-v0"], "--env-id: env_id 'NoSuchTask-v0'"),
                           (["--seeds", "-1"], "--seeds"), (["--max-steps", "300"], "time limit")]:

@@ -6,12 +6,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+from ctrnn_torchrl.agents import plan
 from ctrnn_torchrl.envs.pomdp import episode_steps, make_task_env
 from ctrnn_torchrl.modules.cores import core_parameters
 from ctrnn_torchrl.recipes import ppo_pomdp as ppo
 
 torch.set_num_threads(1)
+
+
+def parse(argv):
+    """The plan of ``ctrnn-ppo ARGV`` (nothing built)."""
+    return plan(ppo.PPOAgent, [*argv, "--out", "/tmp/ctrnn-torchrl-never"])
 
 # Two batches of 2 envs x 100 steps, minibatches of 100 steps in chunks of 50; tiny networks.
 TINY = ["--num-envs", "2", "--steps", "100", "--batch-size", "100", "--seq-len", "50", "--frames", "400",
@@ -66,14 +71,14 @@ def test_discrete_actions_and_learnt_tau_on_cartpole(tmp_path):
     assert m0["hidden"] == [1, 3]
     assert all(1 <= e["return_mean"] <= 500 for e in m0["evals"])
     # tau was learnt: it moved away from 3, per unit, in both cores.
-    taus = torch.tensor(m0["ctrnn_tau"])
+    taus = torch.tensor([r["tau"] for r in m0["core_report"]])
     assert taus.shape == (2, 8) and (taus - 3).abs().max() > 1e-4 and (taus > 1).all()
-    assert m0["evals"] != m1["evals"] or m0["ctrnn_tau"] != m1["ctrnn_tau"]  # the seeds differ
+    assert m0["evals"] != m1["evals"] or m0["core_report"] != m1["core_report"]  # the seeds differ
     # A seed repeats: the same command gives the same evaluations and the same learnt tau.
     again = tmp_path / "again"
     assert ppo.main(base + ["--seeds", "0", "--out", str(again)]) == 0
     m0_again = json.loads((again / "ctrnn" / "seed0" / "metrics.json").read_text())
-    assert m0_again["evals"] == m0["evals"] and m0_again["ctrnn_tau"] == m0["ctrnn_tau"]
+    assert m0_again["evals"] == m0["evals"] and m0_again["core_report"] == m0["core_report"]
 
 
 def test_swingup_reports_the_balance_test(tmp_path):
@@ -84,7 +89,8 @@ def test_swingup_reports_the_balance_test(tmp_path):
     m = json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())
     assert m["task"] == "swingup" and m["frames"] == 480
     assert [c["frames"] for c in m["balance_checks"]] == [240, 480]
-    assert m["first_balance_frames"] is None or m["first_balance_frames"] in (240, 480)
+    assert m["first_balance_steps"] is None or m["first_balance_steps"] in (240, 480)
+    assert m["robust_balance"] in (True, False) and m["kept_trial"] == 4
     # The swing-up is deterministic from rest: every noise-free trial is the same.
     assert m["evals"][0]["return_std"] == pytest.approx(0.0, abs=1e-4)
     assert 0 <= m["final_eval_return"] <= 120 or m["final_eval_return"] < 0  # r in [0, 1], -1 on over-rotation
@@ -92,31 +98,31 @@ def test_swingup_reports_the_balance_test(tmp_path):
 
 
 def _agent(core, env_id="CartPole-v1", extra=()):
-    args = ppo.parse_args(["--env-id", env_id, "--core", core, "--hidden", "8", "--head", "8", *extra])
+    """``(plan, agent)``: the agent of ``core`` built as a run builds it (seed 0), its env the collector's."""
+    p = parse(["--env-id", env_id, "--core", core, "--hidden", "8", "--head", "8", *extra])
     torch.manual_seed(0)
-    env, obs_norm = ppo.make_env(args, 0)
-    return args, env, obs_norm, ppo.make_agent(core, args, env)
+    return p, ppo.PPOAgent(p.config, p.task, core, p.settings[core], p.units[core], 0, torch.device("cpu"))
 
 
 @pytest.mark.parametrize("core", ["ctrnn", "lstm"])
 def test_evaluation_is_deterministic_and_resets_the_state(core):
-    args, _, _, agent = _agent(core)
-    policy, cores = agent["policy"], agent["cores"]
+    p, agent = _agent(core)
+    policy, cores = agent.policy, [agent.actor_core, agent.critic_core]
 
     def evaluate(n):
-        return evaluate_policy(args.task, policy, hide=args.hide, primers=agent["primers"](), episodes=n)
+        return p.task.evaluate(policy, primers=agent.primers(), episodes=n)
 
     assert evaluate(4) == evaluate(4)
     # Episode j starts from the same seed in any batch: the first 2 of 4 episodes are those of a batch of 2.
     assert evaluate(2)["returns"] == evaluate(4)["returns"][:2]
     # An untrained policy drops the pole early, so the rollout holds later episodes: at every episode start
     # ("is_init") the state entering the step is zero, and elsewhere it is not.
-    env = make_task_env(args.task, 4, hide=args.hide, seed=0)
-    for primer in agent["primers"]():
+    env = make_task_env(p.task.name, 4, hide=p.task.hide, seed=0)
+    for primer in agent.primers():
         env.append_transform(primer)
     from torchrl.envs import ExplorationType, set_exploration_type
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        first = env.rollout(episode_steps(args.task), policy, break_when_any_done=False)
+        first = env.rollout(episode_steps(p.task.name), policy, break_when_any_done=False)
     state_keys = [k for k in cores[0].in_keys if k not in ("observation", "is_init")]
     is_init = first["is_init"].squeeze(-1)
     assert is_init[:, 0].all() and is_init[:, 1:].any()
@@ -134,19 +140,18 @@ def test_evaluation_is_deterministic_and_resets_the_state(core):
 
 
 def test_gsde_noise_is_redrawn_every_k_steps_and_the_loss_scores_the_stored_action():
-    args, env, _, agent = _agent("gru", "Pendulum-v1", ["--gsde", "3"])
-    for primer in agent["primers"]():
-        env.append_transform(primer)
+    _, agent = _agent("gru", "Pendulum-v1", ["--gsde", "3"])
+    env = agent.collector.env  # with the agent's primers and the gSDE redraws
     from torchrl.envs import ExplorationType, set_exploration_type
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-        trial = env.rollout(10, agent["policy"])
+        trial = env.rollout(10, agent.policy)
     eps = trial["_eps_gSDE"]
     changed = [bool((eps[:, t] != eps[:, t - 1]).any()) for t in range(1, 10)]
     assert changed == [t % 3 == 0 for t in range(1, 10)]
     # the noisy action is the gSDE module's, and the loss actor's log-prob of it is the stored one
     assert not torch.allclose(trial["action"], trial["loc"])
     with torch.no_grad():
-        dist = agent["loss_actor"].get_dist(trial.clone())
+        dist = agent.loss_actor.get_dist(trial.clone())
     torch.testing.assert_close(dist.log_prob(trial["action"]), trial["action_log_prob"], rtol=0, atol=1e-5)
 
 
@@ -156,31 +161,34 @@ def test_the_task_tables_ctrnn_tau_and_set_over_it():
 
     measured = [float(f"{v:.3f}") for v in np.geomspace(1.5, 10, 64)]  # the list the runs were given by --set
     assert measured[0] == 1.5 and measured[-1] == 10.0 and len(set(measured)) == 64
-    assert ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["tau"] == measured
-    assert len(ppo.parse_args(["--env-id", "CartPole-v1", "--hidden", "16"]).ctrnn["tau"]) == 16
-    assert ppo.parse_args(["--env-id", "CartPole-v1", "--set", "tau=3"]).ctrnn["tau"] == 3.0
-    pendulum = ppo.parse_args(["--env-id", "Pendulum-v1"]).ctrnn
+    def ctrnn(*argv):
+        return parse(argv).settings["ctrnn"]
+
+    assert ctrnn("--env-id", "CartPole-v1")["tau"] == measured
+    assert len(ctrnn("--env-id", "CartPole-v1", "--hidden", "16")["tau"]) == 16
+    assert ctrnn("--env-id", "CartPole-v1", "--set", "tau=3")["tau"] == 3.0
+    pendulum = ctrnn("--env-id", "Pendulum-v1")
     assert pendulum["tau"] == 2.0 and pendulum["centred"]  # Pendulum's CTRNN: one tau, its features centred
-    assert pendulum["psi"] == 8.0 and ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["psi"] == 4.0  # Pendulum's psi 8
-    assert ppo.parse_args(["--env-id", "Pendulum-v1", "--set", "psi=4"]).ctrnn["psi"] == 4.0
-    assert not ppo.parse_args(["--env-id", "CartPole-v1"]).ctrnn["centred"]
-    assert not ppo.parse_args(["--env-id", "Pendulum-v1", "--set", "centred=False"]).ctrnn["centred"]
+    assert pendulum["psi"] == 8.0 and ctrnn("--env-id", "CartPole-v1")["psi"] == 4.0  # Pendulum's psi 8
+    assert ctrnn("--env-id", "Pendulum-v1", "--set", "psi=4")["psi"] == 4.0
+    assert not ctrnn("--env-id", "CartPole-v1")["centred"]
+    assert not ctrnn("--env-id", "Pendulum-v1", "--set", "centred=False")["centred"]
 
 
 def test_mountaincars_ctrnn_has_its_own_units_and_centred_features_unless_the_flags_say_otherwise():
     # MountainCar's CTRNN: 46 units (the LSTM's parameters at 32) and centred features (docs/ppo_pomdp.md)
-    args = ppo.parse_args(["--env-id", "MountainCarContinuous-v0"])
-    assert (args.hidden, args.ctrnn_hidden, args.ctrnn["centred"]) == (32, 46, True)
-    given = ppo.parse_args(["--env-id", "MountainCarContinuous-v0", "--hidden", "16", "--set", "centred=False"])
-    assert (given.hidden, given.ctrnn_hidden, given.ctrnn["centred"]) == (16, 16, False)
-    env = ppo.make_env(args, 0)[0]
-    cores = {kind: ppo.make_agent(kind, args, env)["cores"] for kind in ("ctrnn", "lstm")}
+    p = parse(["--env-id", "MountainCarContinuous-v0", "--core", "ctrnn", "lstm"])
+    assert (p.config.hidden, p.units["ctrnn"], p.units["lstm"], p.settings["ctrnn"]["centred"]) == (32, 46, 32, True)
+    given = parse(["--env-id", "MountainCarContinuous-v0", "--hidden", "16", "--set", "centred=False"])
+    assert (given.units["ctrnn"], given.settings["ctrnn"]["centred"]) == (16, False)
+    agents = {kind: ppo.PPOAgent(p.config, p.task, kind, p.settings[kind], p.units[kind], 0, torch.device("cpu"))
+              for kind in ("ctrnn", "lstm")}
+    cores = {kind: [a.actor_core, a.critic_core] for kind, a in agents.items()}
     assert cores["ctrnn"][0].cell.output_size == 46 and cores["ctrnn"][0].centred
     assert cores["lstm"][0].lstm.hidden_size == 32
     # equal parameters within 3%: the CTRNN's two cores against the LSTM's
     n = {kind: core_parameters(c) for kind, c in cores.items()}
     assert abs(n["ctrnn"] - n["lstm"]) / n["lstm"] < 0.03, n
-    env.close()
 
 
 @pytest.mark.parametrize("env_id, extra, layer", [
@@ -189,10 +197,10 @@ def test_mountaincars_ctrnn_has_its_own_units_and_centred_features_unless_the_fl
     ("MountainCarContinuous-v0", ["--activation", "relu"], torch.nn.ReLU),
 ])
 def test_the_heads_activation_is_the_tasks_or_the_flags(env_id, extra, layer):
-    args, _, _, agent = _agent("gru", env_id, extra)
-    heads = [agent["policy"], agent["critic"]]
+    p, agent = _agent("gru", env_id, extra)
+    heads = [agent.policy, agent.critic]
     kinds = {type(m) for h in heads for m in h.modules() if isinstance(m, (torch.nn.ReLU, torch.nn.Tanh))}
-    assert kinds == {layer} and args.activation == layer.__name__.lower()
+    assert kinds == {layer} and p.config.activation == layer.__name__.lower()
 
 
 def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
@@ -202,7 +210,7 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         (["--core", "gru", "gru"], "--core"),
         (["--set", "tau=0.5"], "tau"),
         (["--set", "tau=[2,3]"], "one per unit"),
-        (["--set", "depth=3"], "NAME=VALUE"),
+        (["--set", "depth=3"], "no setting of the core(s) ctrnn"),
         (["--set", "learn_tau=yes"], "learn_tau"), (["--set", "centred=1"], "centred"),
         (["--set", "learn_tau=True", "tau=1"], "tau > 1"),
         (["--seq-len", "100"], "--seq-len"),
@@ -225,20 +233,15 @@ def test_cli_errors_exit_2_before_any_folder(tmp_path, capsys):
         assert not out.exists()
 
 
-def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_path, monkeypatch):
+def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_path):
     """Pendulum's default (0.5): the first of two batches updates VecNorm's statistics, the second does not;
     with --norm-freeze 1 (the other tasks' default, sb3's VecNormalize) they update to the end."""
     norms = []
-    make_env = ppo.make_env
-
-    def recording(args, seed):
-        env, norm = make_env(args, seed)
-        norms.append(norm)
-        return env, norm
-
-    monkeypatch.setattr(ppo, "make_env", recording)
     for extra in ([], ["--norm-freeze", "1"]):
-        assert ppo.main(["--seeds", "0", "--out", str(tmp_path / str(len(extra)))] + TINY + extra) == 0
+        p = plan(ppo.PPOAgent, ["--seeds", "0", "--out", str(tmp_path / str(len(extra)))] + TINY + extra)
+        for run in p.runs():
+            run.execute()
+            norms.append(run.agent.obs_norm)
     frozen, updating = (json.loads((tmp_path / n / "ctrnn" / "seed0" / "metrics.json").read_text()) for n in ("0", "2"))
     assert frozen["norm_frozen_at_frames"] == 200 and frozen["settings"]["norm_freeze"] == 0.5
     assert updating["norm_frozen_at_frames"] is None and updating["settings"]["norm_freeze"] == 1.0
@@ -246,7 +249,7 @@ def test_norm_freeze_stops_the_observation_statistics_after_its_fraction(tmp_pat
     # the frozen run counted the first batch's 200 steps (and its resets' observations), the other both batches'
     assert norms[0].frozen and not norms[1].frozen
     assert 200 <= counts[0] < 250 and 400 <= counts[1] < 450
-    assert ppo.parse_args(["--env-id", "CartPole-v1"]).norm_freeze == 1.0
+    assert parse(["--env-id", "CartPole-v1"]).config.norm_freeze == 1.0
 
 
 def test_module_env_id(tmp_path, monkeypatch):
@@ -257,10 +260,9 @@ def test_module_env_id(tmp_path, monkeypatch):
         "gymnasium.register('MyCartPole-v0', entry_point=CartPoleEnv, max_episode_steps=50)\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path))
-    args = ppo.parse_args(["--env-id", "my_tasks:MyCartPole-v0", "--hide", "1,3"])
-    assert args.task == "MyCartPole-v0" and args.hide == [1, 3]
-    args.num_envs = 2
-    env, _ = ppo.make_env(args, 0)
+    task = parse(["--env-id", "my_tasks:MyCartPole-v0", "--hide", "1,3"]).task
+    assert task.name == "MyCartPole-v0" and task.hide == (1, 3)
+    env = task.make_env(2, 0)
     assert env.observation_spec["observation"].shape == (2, 2)
     assert env.rollout(60, break_when_any_done=False)["next", "step_count"].max() <= 50
 
@@ -271,11 +273,10 @@ def test_collected_steps_carry_the_critics_state(core):
     a chunk cut anywhere in an episode starts the critic from there, not from zero."""
     from torchrl.collectors import Collector
 
-    args, env, _, agent = _agent(core)
-    for primer in agent["primers"]():
-        env.append_transform(primer)
-    critic_core = agent["cores"][1]
-    batch = next(iter(Collector(env, agent["collect"], frames_per_batch=2 * 40, total_frames=2 * 40)))
+    _, agent = _agent(core)
+    env = agent.collector.env
+    critic_core = agent.critic_core
+    batch = next(iter(Collector(env, agent.collect, frames_per_batch=2 * 40, total_frames=2 * 40)))
     batch = batch.reshape(env.batch_size[0], -1)
     keys = [k for k in critic_core.in_keys if k not in ("observation", "is_init")]
     is_init = batch["is_init"].squeeze(-1)

@@ -5,6 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from ctrnn_torchrl.agents import Task, plan
 from ctrnn_torchrl.analysis.animation import write_swingup_gif
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
 from ctrnn_torchrl.data import pad_slices
@@ -16,9 +17,33 @@ from ctrnn_torchrl.recipes import sac_pomdp as sac
 
 torch.set_num_threads(1)
 
+
+def parse(argv):
+    """The plan of ``ctrnn-sac ARGV`` (nothing built)."""
+    return plan(sac.SACAgent, [*argv, "--out", "/tmp/ctrnn-torchrl-never"])
+
+
+def flags(base, **changes):
+    """``base`` with each ``--name value`` of ``changes`` replaced (or appended)."""
+    out = list(base)
+    for name, value in changes.items():
+        flag = "--" + name.replace("_", "-")
+        if flag in out:
+            out[out.index(flag) + 1] = str(value)
+        else:
+            out += [flag, str(value)]
+    return out
+
+
+def build(argv, core="gru"):
+    """``(plan, agent)``: the agent of ``core`` for ``ctrnn-sac ARGV``, built as a run builds it (seed 0)."""
+    p = parse([*argv, "--core", core])
+    torch.manual_seed(0)
+    return p, sac.SACAgent(p.config, p.task, core, p.settings[core], p.units[core], 0, torch.device("cpu"))
+
 # 3 swing-up trials, the first of random actions, each followed by 12 updates on 4 slices of 12 steps (3 of burn-in).
 TINY = ["--env", "swingup", "--frames", "360", "--init-random-frames", "120", "--slices", "4", "--slice-len", "12",
-        "--burn-in", "3", "--utd", "0.1", "--eval-every", "240", "--eval-episodes", "2", "--hidden", "8",
+        "--burn-in", "3", "--utd", "0.1", "--evals", "2", "--eval-episodes", "2", "--hidden", "8",
         "--head", "16", "--buffer", "1000"]
 
 
@@ -53,13 +78,10 @@ def test_each_core_runs_end_to_end_and_writes_its_files(tmp_path, core):
 
 
 def _slices(core="gru", burn_in=3, S=4, L=10):
-    args = sac.parse_args(["--env", "swingup", "--core", core, "--hidden", "8", "--head", "16", "--slices", str(S),
-                           "--slice-len", str(L), "--burn-in", str(burn_in)])
-    torch.manual_seed(0)
-    env = make_task_env("swingup", 1, seed=0)
-    agent = sac.make_agent(core, args, env)
-    loss = RecurrentSACLoss(agent["actor_head"], agent["qvalue"], actor_core=agent["actor_core"],
-                            critic_core=agent["critic_core"], burn_in=burn_in, loss_function="l2")
+    _, agent = build(["--env", "swingup", "--hidden", "8", "--head", "16", "--slices", str(S), "--slice-len", str(L),
+                      "--burn-in", str(burn_in)], core)
+    loss = RecurrentSACLoss(agent.head, agent.qvalue, actor_core=agent.actor_core, critic_core=agent.critic_core,
+                            burn_in=burn_in, loss_function="l2")
     loss.make_value_estimator(gamma=0.98)
     obs = torch.rand(S, L + 1, 1)
     batch = TensorDict({"observation": obs[:, :-1], "action": torch.rand(S, L, 1) * 4 - 2,
@@ -132,8 +154,8 @@ def test_the_actor_loss_does_not_train_the_critic_core_and_the_target_core_soft_
 
 
 def test_sampled_slices_never_cross_a_trial_boundary():
-    args = sac.parse_args(TINY + ["--core", "gru", "--slices", "32", "--slice-len", "40", "--buffer", "2000"])
-    buffer = sac.make_buffer(args)
+    _, agent = build(flags(TINY, slices=32, slice_len=40, buffer=2000))
+    buffer = agent.buffer
     env = make_task_env("swingup", 1, seed=0)
     from torchrl.collectors import Collector
 
@@ -141,7 +163,7 @@ def test_sampled_slices_never_cross_a_trial_boundary():
     for batch in collector:
         buffer.extend(batch.reshape(-1))
     collector.shutdown()
-    sample = sac.sample_slices(buffer, args)
+    sample = agent.sample()
     assert sample.shape == (32, 40) and sample["collector", "mask"].all()  # trials of 120 steps: no slice cut short
     traj = sample["collector", "traj_ids"]
     assert (traj == traj[:, :1]).all()  # one trajectory per slice
@@ -152,12 +174,11 @@ def test_sampled_slices_never_cross_a_trial_boundary():
 
 @pytest.mark.parametrize("core", ["ctrnn", "lstm"])
 def test_evaluation_is_deterministic_with_the_state_reset(core):
-    args = sac.parse_args(["--env-id", "Pendulum-v1", "--core", core, "--hidden", "8", "--head", "16"])
-    env = make_task_env(args.task, 1, hide=args.hide, seed=0)
-    policy = sac.make_agent(core, args, env)["policy"]
+    p, agent = build(["--env-id", "Pendulum-v1", "--hidden", "8", "--head", "16"], core)
+    policy = agent.policy
 
     def evaluate(n):
-        return evaluate_policy(args.task, policy, hide=args.hide, primers=sac.primers(policy), episodes=n)
+        return p.task.evaluate(policy, primers=sac.primers(policy), episodes=n)
 
     assert evaluate(3) == evaluate(3)
     assert evaluate(2)["returns"] == evaluate(3)["returns"][:2]
@@ -197,13 +218,11 @@ def test_a_run_records_the_target_entropy_it_aimed_at_and_the_alpha_it_started_f
     assert m["target_entropy"] == -2.5 and m["settings"]["alpha_init"] == 0.01
     alpha = (tmp_path / "mlp" / "seed0" / "logs" / "sac" / "scalars" / "alpha.csv").read_text().split()[0]
     assert float(alpha.split(",")[1]) == pytest.approx(0.01, rel=0.05)  # after the first round of updates
-    args = sac.parse_args(["--env", "swingup", "--alpha-init", "0.05"])
-    agent = sac.make_agent("gru", args, make_task_env("swingup", 1, seed=0))
-    loss = sac.make_loss("gru", args, agent, make_task_env("swingup", 1, seed=0).action_spec_unbatched)["loss"]
-    assert loss.log_alpha.exp().item() == pytest.approx(0.05)
+    _, agent = build(["--env", "swingup", "--alpha-init", "0.05"])
+    assert agent.loss.log_alpha.exp().item() == pytest.approx(0.05)
     for bad in ("0", "-1", "nan"):
         with pytest.raises(SystemExit):
-            sac.parse_args(["--env", "swingup", "--alpha-init", bad])
+            parse(["--env", "swingup", "--alpha-init", bad])
 
 
 def _trials(lengths, terminated_last=True):
@@ -223,11 +242,11 @@ def _trials(lengths, terminated_last=True):
 
 def test_trials_cut_short_are_replayed_whole_and_padded():
     # an over-rotated trial ends early; strict slices never drew it, so its failure was never in a loss
-    args = sac.parse_args(TINY + ["--core", "ctrnn", "--slices", "64", "--slice-len", "120", "--burn-in", "0", "--buffer", "8000"])
-    buffer = sac.make_buffer(args)
+    _, agent = build(flags(TINY, slices=64, slice_len=120, burn_in=0, buffer=8000), "ctrnn")
+    buffer = agent.buffer
     buffer.extend(_trials([120, 50, 120, 30]))
     torch.manual_seed(0)
-    sample = sac.sample_slices(buffer, args)
+    sample = agent.sample()
     mask, first = sample["collector", "mask"], sample["observation"][:, 0, 0]
     assert sample.shape == (64, 120) and set(first.tolist()) == {0.0, 1.0, 2.0, 3.0}  # whole trials from step 0
     lengths = {0.0: 120, 1.0: 50, 2.0: 120, 3.0: 30}
@@ -246,12 +265,11 @@ def test_the_samplers_padded_layout_gives_the_losses_of_pad_slices():
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     from torchrl.data.replay_buffers.samplers import SliceSampler
 
-    args = sac.parse_args(TINY + ["--core", "ctrnn", "--slices", "8", "--slice-len", "32", "--burn-in", "4"])
-    _, loss, _ = _slices("ctrnn", burn_in=4, S=8, L=32)
+    agent, loss, _ = _slices("ctrnn", burn_in=4, S=8, L=32)
     data = _trials([120, 20, 120, 7, 60])
     flat = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=256,
                                   sampler=SliceSampler(slice_len=32, end_key=("next", "done"), strict_length=False))
-    batch_time = sac.make_buffer(args)
+    batch_time = agent.buffer
     flat.extend(data)
     batch_time.extend(data)
     padded = 0
@@ -259,7 +277,7 @@ def test_the_samplers_padded_layout_gives_the_losses_of_pad_slices():
         torch.manual_seed(seed)
         a = pad_slices(flat.sample(), 8, 32)
         torch.manual_seed(seed)
-        b = sac.sample_slices(batch_time, args)
+        b = agent.sample()
         padded += int((~b["collector", "mask"]).any())
         assert torch.equal(a["collector", "mask"], b["collector", "mask"])
         torch.manual_seed(3)
@@ -301,11 +319,10 @@ def test_the_loss_reads_the_real_steps_of_padded_slices_only():
 
 
 def test_the_heads_can_read_the_observation_beside_the_memory(tmp_path):
-    args = sac.parse_args(["--env", "swingup", "--core", "ctrnn", "--hidden", "8", "--head", "16", "--obs-to-heads"])
-    agent = sac.make_agent("ctrnn", args, make_task_env("swingup", 1, seed=0))
-    assert "observation" in agent["actor_head"].in_keys and agent["qvalue"].in_keys == ["q_embed", "observation", "action"]
-    assert agent["qvalue"].module.net[0].in_features == 8 + 1 + 1 and agent["spec"]["obs_to_heads"] is True
-    assert not sac.parse_args(["--env", "swingup"]).obs_to_heads  # the task's default: the features alone
+    _, agent = build(["--env", "swingup", "--hidden", "8", "--head", "16", "--obs-to-heads"], "ctrnn")
+    assert "observation" in agent.head.in_keys and agent.qvalue.in_keys == ["q_embed", "observation", "action"]
+    assert agent.qvalue.module.net[0].in_features == 8 + 1 + 1 and agent.spec["obs_to_heads"] is True
+    assert not parse(["--env", "swingup"]).config.obs_to_heads  # the task's default: the features alone
     assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--obs-to-heads"] + TINY) == 0
     m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
     assert m["settings"]["obs_to_heads"] is True
@@ -333,13 +350,13 @@ def test_the_cores_can_read_the_last_action_and_the_policy_file_keeps_it(tmp_pat
 
     if LastAction is None:
         with pytest.raises(SystemExit) as err:
-            sac.parse_args(["--env", "swingup", "--last-action"])
+            parse(["--env", "swingup", "--last-action"])
         assert err.value.code == 2
         return
-    assert not sac.parse_args(["--env", "swingup"]).last_action  # off unless asked
+    assert not parse(["--env", "swingup"]).task.last_action  # off unless asked
     assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--last-action"] + TINY) == 0
     m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
-    assert m["settings"]["last_action"] is True
+    assert m["settings"]["task"]["last_action"] is True
     policy = load_policy(tmp_path / "ctrnn" / "seed0" / "policy.pt")
     assert policy.metadata["config"]["last_action"] is True and policy[0].in_keys[0] == "observation"
     assert policy.metadata["config"] == {"full_observation": False, "radians": True, "last_action": True}
@@ -353,9 +370,9 @@ def test_collection_can_correlate_the_policys_noise_in_time(tmp_path):
     from ctrnn_torchrl.modules import OUTanhNormalSample
     from tensordict.nn import TensorDictSequential
 
-    args = sac.parse_args(["--env", "swingup", "--core", "gru", "--hidden", "8", "--head", "16"])
+    _, agent = build(["--env", "swingup", "--hidden", "8", "--head", "16"])
     env = make_task_env("swingup", 2, seed=0, radians=True)
-    actor = sac.make_agent("gru", args, env)["policy"]
+    actor = agent.policy
     collect = TensorDictSequential(actor, OUTanhNormalSample(-2.0, 2.0, correlation_steps=6.0))
     for p in sac.primers(collect):  # the actor core's state and the noise's
         env.append_transform(p)
@@ -366,9 +383,9 @@ def test_collection_can_correlate_the_policys_noise_in_time(tmp_path):
     lag1 = torch.corrcoef(torch.stack([nxt[:, 1:120].flatten(), nxt[:, :119].flatten()]))[0, 1]
     assert lag1 > 0.6  # exp(-1/6) = 0.85; white noise ~0
     with pytest.raises(SystemExit):
-        sac.parse_args(["--env", "swingup", "--explore-correlation", "-1"])
-    assert sac.parse_args(["--env", "swingup"]).explore_correlation == 5.0  # the swing-up's default
-    assert sac.parse_args(["--env-id", "Pendulum-v1"]).explore_correlation == 0.0  # white: TorchRL's own sampling
+        parse(["--env", "swingup", "--explore-correlation", "-1"])
+    assert parse(["--env", "swingup"]).config.explore_correlation == 5.0  # the swing-up's default
+    assert parse(["--env-id", "Pendulum-v1"]).config.explore_correlation == 0.0  # white: TorchRL's own sampling
     assert sac.main(["--core", "ctrnn", "--out", str(tmp_path), "--explore-correlation", "5"] + TINY) == 0
     m = json.loads((tmp_path / "ctrnn" / "seed0" / "metrics.json").read_text())
     assert m["settings"]["explore_correlation"] == 5.0 and m["frames"] == 360
@@ -376,17 +393,17 @@ def test_collection_can_correlate_the_policys_noise_in_time(tmp_path):
 
 def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monkeypatch):
     # the second trial's check "balances" and its 20 s test passes; the final weights fail the test
-    real_evaluate, calls, robust = sac.evaluate_policy, [], iter([True, False])
+    real_evaluate, calls, robust = Task.evaluate, [], iter([True, False])
 
-    def evaluate(*a, episodes, **kw):
-        out = real_evaluate(*a, episodes=episodes, **kw)
+    def evaluate(self, policy, *, episodes, **kw):
+        out = real_evaluate(self, policy, episodes=episodes, **kw)
         if episodes == 1:
             calls.append(1)
             out["balanced"] = [len(calls) == 2]
         return out
 
-    monkeypatch.setattr(sac, "evaluate_policy", evaluate)
-    monkeypatch.setattr(sac, "robust_test", lambda actor, **kw: next(robust))
+    monkeypatch.setattr(Task, "evaluate", evaluate)
+    monkeypatch.setattr(Task, "robust", lambda self, policy, **kw: next(robust))
     assert sac.main(["--core", "gru", "--out", str(tmp_path)] + TINY) == 0
     m = json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())
     assert m["first_balance_trial"] == 2 and m["kept_trial"] == 2
@@ -394,25 +411,28 @@ def test_the_swingup_keeps_the_last_policy_that_held_the_20s_test(tmp_path, monk
     assert [c.get("robust", False) for c in m["balance_checks"]] == [False, True, False]
     policy = load_policy(tmp_path / "gru" / "seed0" / "policy.pt")  # the weights of trial 2's check, not the last
     assert policy.metadata["trials"] == 2 and policy.metadata["frames"] == 240
-    ev = real_evaluate("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
+    ev = evaluate_policy("swingup", policy, primers=sac.primers(policy), episodes=1, **policy.metadata["config"])
     assert ev["returns"][0] == pytest.approx(m["balance_checks"][1]["return"], rel=1e-4, abs=0)
     assert ev["returns"][0] != pytest.approx(m["final_eval_return"], rel=1e-2, abs=0)
-    assert sac.parse_args(["--env", "swingup"]).keep and not sac.parse_args(["--env-id", "Pendulum-v1"]).keep
+    assert parse(["--env", "swingup"]).config.keep and not parse(["--env-id", "Pendulum-v1"]).config.keep
     with pytest.raises(SystemExit):
-        sac.parse_args(["--env-id", "Pendulum-v1", "--keep"])
+        parse(["--env-id", "Pendulum-v1", "--keep"])
 
 
 def test_the_swingups_and_pendulums_ctrnn_centres_its_features_unless_set_otherwise():
-    assert sac.parse_args(["--env", "swingup"]).ctrnn["centred"]  # the task's default
-    assert not sac.parse_args(["--env", "swingup", "--set", "centred=False"]).ctrnn["centred"]  # --set overrides it
+    def ctrnn(*argv):
+        return parse(argv).settings["ctrnn"]
+
+    assert ctrnn("--env", "swingup")["centred"]  # the task's default
+    assert not ctrnn("--env", "swingup", "--set", "centred=False")["centred"]  # --set overrides it
     swingup = {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0}  # the swing-up's own
-    assert sac.parse_args(["--env", "swingup", "--set", "tau=3"]).ctrnn == {**swingup, "tau": 3.0}
-    assert sac.parse_args(["--env", "swingup", "--set", "psi=4"]).ctrnn == {**swingup, "psi": 4.0}
-    pendulum = sac.parse_args(["--env-id", "Pendulum-v1"])  # Pendulum's own: the PPO recipe's CTRNN, gamma 0.9
-    assert pendulum.ctrnn == {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0} and pendulum.gamma == 0.9
-    overridden = sac.parse_args(["--env-id", "Pendulum-v1", "--gamma", "0.99", "--set", "psi=4"])  # flags win
-    assert overridden.gamma == 0.99 and overridden.ctrnn == {**CTRNN_DEFAULTS, "centred": True, "psi": 4.0}
-    assert not sac.parse_args(["--env-id", "MountainCarContinuous-v0"]).ctrnn["centred"]  # elsewhere CTRNN_DEFAULTS'
-    args = sac.parse_args(["--env", "swingup", "--hidden", "8", "--head", "16"])
-    agent = sac.make_agent("ctrnn", args, make_task_env("swingup", 1, seed=0, radians=True))
-    assert agent["actor_core"].centred and agent["critic_core"].centred and agent["spec"]["ctrnn"]["centred"]
+    assert ctrnn("--env", "swingup", "--set", "tau=3") == {**swingup, "tau": 3.0}
+    assert ctrnn("--env", "swingup", "--set", "psi=4") == {**swingup, "psi": 4.0}
+    pendulum = parse(["--env-id", "Pendulum-v1"])  # Pendulum's own: the PPO recipe's CTRNN, gamma 0.9
+    assert pendulum.settings["ctrnn"] == {**CTRNN_DEFAULTS, "centred": True, "psi": 8.0} and pendulum.config.gamma == 0.9
+    overridden = parse(["--env-id", "Pendulum-v1", "--gamma", "0.99", "--set", "psi=4"])  # flags win
+    assert overridden.config.gamma == 0.99
+    assert overridden.settings["ctrnn"] == {**CTRNN_DEFAULTS, "centred": True, "psi": 4.0}
+    assert not ctrnn("--env-id", "MountainCarContinuous-v0")["centred"]  # elsewhere CTRNN_DEFAULTS'
+    _, agent = build(["--env", "swingup", "--hidden", "8", "--head", "16"], "ctrnn")
+    assert agent.actor_core.centred and agent.critic_core.centred and agent.spec["settings"]["centred"]

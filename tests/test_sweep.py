@@ -233,3 +233,26 @@ def test_a_signal_stops_a_sweep_with_a_line_saying_where_and_no_summary(ray_addr
         argv[argv.index("--max-trials") + 1] = "4"  # to a budget its trials have reached: done at once
         assert sweep_recipe.main([*argv, "--no-figures", "--out", str(out)]) == 0
         assert (out / "summary.md").exists()
+
+
+def test_a_finished_trial_whose_records_were_deleted_is_written_again(whole, tmp_path, capsys):
+    """Its records.pt gone, a rerun does not report a signal that never came: the trial writes its outputs again."""
+    out = tmp_path / "copy"
+    shutil.copytree(whole, out)
+    (out / "tune" / "phi20.0" / "records.pt").unlink()
+    code = sweep_recipe.main([*TINY, "--no-figures", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err[-3000:]
+    assert (out / "tune" / "phi20.0" / "records.pt").exists() and (out / "summary.md").exists()
+    assert metrics(out) == metrics(whole)
+
+
+def test_an_address_no_cluster_answers_at_is_one_line_and_leaves_no_lock(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "never"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, str(SWEEP), *TINY, "--address", "127.0.0.1:1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, env=env)  # a process with no Ray of its own
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    err = proc.stderr.strip().splitlines()[-1]
+    assert "no Ray cluster answers at 127.0.0.1:1" in err and "token" not in err.lower() and "Traceback" not in proc.stderr
+    assert not out.exists()

@@ -9,9 +9,11 @@ wrote them, and writes ``OUT/summary.md`` and ``OUT/learning_curve.png``.
 """
 from __future__ import annotations
 
-import json
 import statistics
 from pathlib import Path
+
+from .._io import write_text_atomically
+from ..lifecycle.files import read_json
 
 __all__ = ["ORDER", "load_runs", "plot_curves", "report", "summary_table"]
 
@@ -23,7 +25,9 @@ def load_runs(out: Path) -> dict[str, list[dict]]:
     """``{core: [metrics, ...]}`` from ``out/*/seed*/metrics.json``, cores in :data:`ORDER`, seeds ascending."""
     runs: dict[str, list[dict]] = {}
     for path in sorted(Path(out).glob("*/seed*/metrics.json")):
-        m = json.loads(path.read_text())
+        m = read_json(path, what="metrics file")
+        if not isinstance(m, dict) or "core" not in m or "seed" not in m:
+            raise ValueError(f"{path}: not a run's metrics (no core or seed)")
         runs.setdefault(m["core"], []).append(m)
     if not runs:
         raise FileNotFoundError(f"no */seed*/metrics.json under {out}")
@@ -32,7 +36,9 @@ def load_runs(out: Path) -> dict[str, list[dict]]:
 
 
 def _mean_std(values) -> str:
-    values = list(values)
+    values = [v for v in values if v is not None]
+    if not values:
+        return "-"
     if len(values) == 1:
         return f"{values[0]:.1f}"
     return f"{statistics.fmean(values):.1f} ± {statistics.pstdev(values):.1f}"
@@ -59,7 +65,9 @@ def summary_table(runs: dict[str, list[dict]], *, title: str | None = None) -> s
     lines += [head, sep]
     for core, rs in runs.items():
         finals = [m["final_eval_return"] for m in rs]
-        row = (f"| {core} | {len(rs)} | {_mean_std(finals)} | {', '.join(f'{v:.1f}' for v in finals)} | "
+        per_seed = ", ".join("diverged" if m.get("diverged") else ("-" if v is None else f"{v:.1f}")
+                             for m, v in zip(rs, finals))
+        row = (f"| {core} | {len(rs)} | {_mean_std(finals)} | {per_seed} | "
                f"{statistics.fmean(m['steps_per_s'] for m in rs):.0f} | "
                f"{statistics.fmean(1000 / m['steps_per_s'] for m in rs):.2f} | {rs[0]['core_parameters']} |")
         if swingup:
@@ -82,6 +90,9 @@ def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str | None = 
     first = next(iter(runs.values()))[0]
     fig, ax = plt.subplots(figsize=(6, 4))
     for core, rs in runs.items():
+        rs = [m for m in rs if not m.get("diverged") and m["evals"]]
+        if not rs:
+            continue
         n = min(len(m["evals"]) for m in rs)
         frames = [e["frames"] for e in rs[0]["evals"][:n]]
         values = torch.tensor([[e["return_mean"] for e in m["evals"][:n]] for m in rs], dtype=torch.float64)
@@ -103,6 +114,10 @@ def report(out: Path, *, title: str | None = None) -> str:
     out = Path(out)
     runs = load_runs(out)
     text = summary_table(runs, title=title)
-    (out / "summary.md").write_text(text)
+    diverged = [f"{c} seed {m['seed']} at {m['diverged'].get('frames')} frames ({m['diverged'].get('cause')})"
+                for c, rs in runs.items() for m in rs if m.get("diverged")]
+    if diverged:
+        text += "\nDiverged (no policy.pt; out of the means): " + "; ".join(diverged) + ".\n"
+    write_text_atomically(out / "summary.md", text)
     plot_curves(runs, out / "learning_curve.png", title=title)
     return text

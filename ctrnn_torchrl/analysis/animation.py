@@ -20,6 +20,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 
+from .._constants import CONTROL_PERIOD, TRIAL_STEPS
+from .._io import WriteError, cause
 from ..envs import make_swingup_env, swingup_env_kwargs
 from ..envs.native import policy_rollout
 from torchrl.modules.utils import get_primers_from_module
@@ -27,12 +29,13 @@ from .metrics import (
     BALANCE_STEPS, BALANCE_TOLERANCE_DEG, ROBUST_LAST, ROBUST_STEPS, is_balanced, pearson, trial_mask,
 )
 
-__all__ = ["swingup_rollout", "write_swingup_gif", "TRIAL_STEPS", "CONTROL_PERIOD"]
+__all__ = ["swingup_rollout", "write_swingup_gif", "gif_bytes", "TRIAL_STEPS", "CONTROL_PERIOD"]
 
-#: Seconds per control step (Sec. 3: the network acts every 50 ms).
-CONTROL_PERIOD = 0.05
-#: Control steps of one trial (Sec. 3: 6 s); ``balanced`` is judged on these.
-TRIAL_STEPS = 120
+
+def gif_bytes(seconds: float, fps: float = 10.0, dpi: float = 70.0) -> float:
+    """The memory :func:`write_swingup_gif` holds before it writes: one 8 x 3.6 inch palette frame a ``1 / fps`` s."""
+    return math.ceil(seconds * fps) * (8 * dpi) * (3.6 * dpi)
+
 
 
 def _env_kwargs(policy: TensorDictSequential) -> dict:
@@ -149,9 +152,14 @@ class _BlitPillowWriter:
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
             tmp = self.path.with_name(self.path.name + ".tmp.gif")
-            self.writer.outfile = str(tmp)
-            self.writer.finish()
-            os.replace(tmp, self.path)
+            try:
+                self.writer.outfile = str(tmp)
+                self.writer.finish()
+                os.replace(tmp, self.path)
+            except Exception as err:  # a folder in the way, a full disk: no .tmp.gif left, one line
+                tmp.unlink(missing_ok=True)
+                self.writer._frames = []
+                raise WriteError(f"{self.path}: cannot write the GIF ({cause(err)})") from err
         self.writer._frames = []
         return False
 

@@ -16,10 +16,11 @@ import torch
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
+from ..envs import make_swingup_env
 from ..envs.pomdp import SWINGUP, episode_steps, make_task_env
-from .metrics import is_balanced, trial_mask
+from .metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
 
-__all__ = ["EVAL_EPISODES", "EVAL_SEED", "evaluate_episodes", "evaluate_policy", "summarize_returns"]
+__all__ = ["EVAL_EPISODES", "EVAL_SEED", "evaluate_episodes", "evaluate_policy", "robust_balance", "summarize_returns"]
 
 #: Gymnasium seed of the first evaluation episode: episode ``j`` starts from ``EVAL_SEED + j``.
 EVAL_SEED = 1_000_000
@@ -94,3 +95,23 @@ def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transfo
     out = evaluate_episodes(env, policy, episode_steps(task), swingup=task == SWINGUP, reset_kwargs=seeds)
     env.close()
     return out
+
+
+def robust_balance(policy: Callable, *, primers=(), transforms=(), full_observation: bool = False,
+                   radians: bool = False, last_action: bool = False) -> bool:
+    """The swing-up's 20 s test of ``policy``: noise-free from rest, the last 15 s within 10 degrees of upright.
+
+    ``docs/readings.md`` ("Success"); the env as :func:`evaluate_policy` builds the swing-up, with
+    ``transforms`` and the policy's ``primers`` appended. An over-rotation fails it.
+    """
+    env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation, radians=radians,
+                           last_action=last_action)
+    for t in list(transforms) + list(primers):
+        env.append_transform(t)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
+        roll = env.rollout(ROBUST_STEPS, policy)
+    theta = roll["next", "truth", "theta"].squeeze(-1)
+    if theta.shape[-1] < ROBUST_STEPS:  # over-rotated
+        return False
+    mask = trial_mask(roll["next", "done"].squeeze(-1))
+    return bool(is_balanced(theta, mask, roll["next", "terminated"].squeeze(-1), last=ROBUST_LAST)[0])

@@ -11,6 +11,8 @@ import math
 
 import torch
 
+from .._constants import TRIAL_STEPS
+
 __all__ = [
     "trial_mask", "is_hold", "is_balanced", "upright_error_deg", "pearson", "linear_r2", "value_max",
     "BALANCE_STEPS", "BALANCE_TOLERANCE_DEG", "ROBUST_STEPS", "ROBUST_LAST",
@@ -37,7 +39,7 @@ def is_hold(
     *,
     last: int = 40,
     threshold: float = 0.9,
-    max_steps: int = 120,
+    max_steps: int = TRIAL_STEPS,
 ) -> torch.Tensor:
     """The paper's hold (``docs/readings.md``, "Success"): a full-length trial without over-rotation whose last ``last`` rewards exceed ``threshold``.
 

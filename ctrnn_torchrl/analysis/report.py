@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import statistics
@@ -12,10 +11,16 @@ import torch
 from tensordict import TensorDictBase
 
 from .._io import write_text_atomically
+from ..lifecycle.files import write_json
 from . import figures
 from .metrics import is_balanced, is_hold, linear_r2, pearson, value_max
 
-__all__ = ["LearnerRecord", "write_learner_outputs", "write_summary"]
+__all__ = ["LEARNER_OUTPUTS", "LearnerRecord", "write_learner_outputs", "write_summary"]
+
+#: The files a swing-up run writes per learner at its end (beside its logs): none of them may outlive a resume that
+#: trains on, or they would look current beside a newer checkpoint.
+LEARNER_OUTPUTS = ("metrics.json", "policy.pt", "final_policy.pt", "swingup.gif", "learning_curve.png",
+                   "phase_portraits.png", "time_course.png", "context_vs_speed.png", "best_context_unit.png")
 
 
 def _finite(x: float) -> float | None:
@@ -78,6 +83,8 @@ class LearnerRecord:
         self.first_robust_trial: int | None = None
         # in a population: each exploit step that replaced this learner's state, (trials, source)
         self.exploits: list[tuple[int, str]] = []
+        # a learner whose loss or weights turned non-finite (or beyond bound): {"trial", "cause"}; its records stop there
+        self.diverged: dict | None = None
 
     @property
     def success(self) -> bool:
@@ -176,6 +183,18 @@ class LearnerRecord:
                        learned_balance=float(self.learned_balance))
         return out
 
+    def _metrics_without_trials(self) -> dict:
+        """:meth:`metrics` of a learner with no trial recorded (it diverged in its first update)."""
+        return {"name": self.name, "seed": self.seed, "learned_balance": False, "learned_balance_trial": None,
+                "learned_balance_wall_s": None, "kept_balance": False, "robust_balance": self.robust_balance,
+                "eval_return": None, "best_eval_return": None, "robust_return": None, "first_robust_trial": None,
+                "exploits": [], "diverged": getattr(self, "diverged", None), "success": False, "success_trial": None,
+                "success_trial_total": None, "success_wall_s": None, "trials_total": 0, "trials_stored": 0,
+                "eval_success": False, "best_return": None, "returns": [], "stored": [], "eval_returns": [],
+                "eval_balanced": [], "eval_trials": [], **_blank_analysis(), "wall_s": self.wall_s,
+                "collect_s": self.collect_s, "train_s": self.train_s, "eval_s": self.eval_s,
+                "config": dataclasses.asdict(self.config)}
+
     def key_trial(self) -> tuple[str, TensorDictBase]:
         """Where the context and value are analysed: the balanced noise-free trial, else the holding one, else the last."""
         for label in ("balanced eval", "first hold", "last trial"):
@@ -185,6 +204,8 @@ class LearnerRecord:
 
     def metrics(self) -> dict:
         """The ``metrics.json`` of ``docs/readings.md`` ("What a run writes")."""
+        if not self.snapshots:  # diverged in its first update: nothing to analyse
+            return self._metrics_without_trials()
         label, trial = self.key_trial()
         mask = trial.get("mask")
         n = int(mask.sum())
@@ -206,6 +227,7 @@ class LearnerRecord:
             "robust_return": self.robust_return,
             "first_robust_trial": getattr(self, "first_robust_trial", None),
             "exploits": [{"trial": t, "source": s} for t, s in getattr(self, "exploits", [])],
+            "diverged": getattr(self, "diverged", None),
             "success": self.success,
             "success_trial": self.success_trial,
             "success_trial_total": self.success_trial_total,
@@ -237,6 +259,12 @@ class LearnerRecord:
         }
 
 
+def _blank_analysis() -> dict:
+    return {"value_max": None, "value_max_theta_deg": None, "value_max_theta_dot_deg": None, "context_speed_corr": [],
+            "speed_r2": {"theta": None, "theta_context": None}, "final_context_speed_corr": None,
+            "final_speed_r2": None, "analysed_trial": None}
+
+
 def _context_numbers(trial: TensorDictBase) -> tuple[list, dict]:
     """``(context_speed_corr, speed_r2)`` of one noise-free trial ``[T]``: each context unit's r with the true
     speed, and the linear R² of the speed on theta alone (``"theta"``) and on theta with the context units."""
@@ -254,7 +282,7 @@ def write_learner_outputs(record: LearnerRecord, out: str | os.PathLike, *, figu
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     metrics = record.metrics()
-    _write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    write_json(out / "metrics.json", metrics, what="metrics")
     if not figures_too:
         return metrics
     figures.learning_curve(
@@ -304,10 +332,10 @@ def write_summary(records: list[LearnerRecord], path: str | os.PathLike, *, conf
         rows.append(
             f"| {rec.name} | {m['learned_balance_trial'] or '-'} | {_num(m['learned_balance_wall_s'], 0)} "
             f"| {_yes(m['kept_balance'])} | {_yes(m['robust_balance'])} | {_num(m['eval_return'], 1)} | {hold} "
-            f"| {m['best_return']:.1f} | {corr:.2f} "
+            f"| {_num(m['best_return'], 1)} | {corr:.2f} "
             f"| {_num(m['speed_r2']['theta'], 2)} / {_num(m['speed_r2']['theta_context'], 2)} "
-            f"| {m['value_max']:.2f} | {m['wall_s']:.0f} "
-            f"| {'balanced' if rec.learned_balance else 'not balanced: the best return'} (trial {rec.best_params_trial}) |"
+            f"| {_num(m['value_max'], 2)} | {m['wall_s']:.0f} "
+            f"| {_kept_policy(rec)} |"
         )
     n = len(records)
     text = "\n".join(rows) + "\n\n" + _counts(records) + "\n"
@@ -345,7 +373,21 @@ def _counts(records: list[LearnerRecord]) -> str:
     if robust:
         text += f" Robust (20 s noise-free, the last 15 s balanced): {sum(robust)} of {len(robust)}."
     text += f" Noisy hold (the paper's test): {sum(r.success for r in records)} of {n}."
+    diverged = [r for r in records if getattr(r, "diverged", None)]
+    if diverged:
+        text += (f" Diverged (a loss or weight non-finite or beyond bound; their records stop there): {len(diverged)} "
+                 f"of {n}: " + ", ".join(f"{r.name} at trial {r.diverged['trial']}" for r in diverged) + ".")
     return text
+
+
+def _kept_policy(rec: LearnerRecord) -> str:
+    """The summary's ``policy.pt`` cell: which network the file holds, or why there is none."""
+    diverged = getattr(rec, "diverged", None)
+    kept = (f"{'balanced' if rec.learned_balance else 'not balanced: the best return'} (trial {rec.best_params_trial})"
+            if rec.best_params is not None else "none")
+    if diverged:
+        return f"diverged at trial {diverged['trial']} ({diverged['cause']}); kept: {kept}"
+    return kept
 
 
 def _by_population(records: list[LearnerRecord], size: int) -> str:

@@ -5,6 +5,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from .._constants import TRIAL_STEPS
 from .writers import TOTAL_REWARD_KEY, TRIAL_INDEX_KEY, RewardThresholdWriter
 
 __all__ = ["ConsolidationReplayBuffer"]
@@ -99,7 +100,7 @@ class ConsolidationReplayBuffer(TensorDictReplayBuffer):
         capacity: int = 1000,
         ratio: float = 0.8,
         window: int | None = None,
-        max_steps: int = 120,
+        max_steps: int = TRIAL_STEPS,
         reward_key: NestedKey = ("next", "reward"),
         mask_key: NestedKey = "mask",
         **kwargs,

@@ -11,6 +11,8 @@ from tensordict import NestedKey, TensorDictBase, pad, unravel_key
 from torchrl.data.replay_buffers.storages import Storage
 from torchrl.data.replay_buffers.writers import Writer
 
+from .._constants import TRIAL_STEPS
+
 __all__ = ["RewardThresholdWriter", "TOTAL_REWARD_KEY", "TRIAL_INDEX_KEY"]
 
 #: Key under which every stored trial keeps its total reward, shape
@@ -108,7 +110,7 @@ class RewardThresholdWriter(Writer):
         ratio: float = 0.8,
         *,
         window: int | None = None,
-        max_steps: int = 120,
+        max_steps: int = TRIAL_STEPS,
         reward_key: NestedKey = ("next", "reward"),
         mask_key: NestedKey = "mask",
     ) -> None:

@@ -19,6 +19,7 @@ from torchrl.envs import (
 )
 
 from .. import _native
+from .._constants import TRIAL_STEPS
 from .transforms import AngleOnlyObservation, last_action_transforms
 
 __all__ = ["SwingUpPendulumEnv", "make_swingup_env"]
@@ -340,7 +341,7 @@ def make_swingup_env(
     batch_size: int | Sequence[int] | None = None,
     *,
     full_observation: bool = False,
-    max_steps: int = 120,
+    max_steps: int = TRIAL_STEPS,
     mapping: str | Callable[[torch.Tensor], torch.Tensor] = "linear",
     radians: bool = False,
     last_action: bool = False,

@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import RewardSum, Transform, TransformedEnv
 
+from .._constants import TRIAL_STEPS
 from .gym import gym_spec, make_gym_env
 from .pendulum import make_swingup_env
 from .transforms import last_action_transforms
@@ -32,7 +33,7 @@ SWINGUP = "swingup"
 def episode_steps(task: str) -> int:
     """The task's episode length: its time limit (the swing-up: 120 steps)."""
     if task == SWINGUP:
-        return 120
+        return TRIAL_STEPS
     return gym_spec(task).max_episode_steps or 1000
 
 

@@ -19,12 +19,27 @@ from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, is_hold, 
 from ..data import ConsolidationReplayBuffer, apply_failure_penalty
 from ..envs import make_swingup_env, swingup_env_kwargs
 from ..envs.native import cell_weights, native_rollout, rollout_layout, swingup_kernel_env
+from ..lifecycle.limits import check_memory
 from ..modules import ActorCriticHead, CTRNNModule, TrialOUNoise
 from ..objectives import CTRNNActorCriticLoss
 from ..objectives.native_train import native_train_epochs
 from .config import PER_LEARNER, LearnerConfig
 
-__all__ = ["BatchedLearners", "LearnerSchedules"]
+__all__ = ["BatchedLearners", "DIVERGENCE_BOUND", "LearnerSchedules", "database_bytes"]
+
+#: A learner diverged when a weight or a loss term is non-finite, or a weight's magnitude exceeds this: a
+#: sigmoid network whose weights reach it is saturated through (``--set lr=1e6`` drives them to 6e6).
+DIVERGENCE_BOUND = 1e6
+
+
+def database_bytes(config: LearnerConfig, n: int, obs_size: int = 1) -> int:
+    """What ``n`` learners' databases of ``config.capacity`` trials take once full (the storage is allocated at once).
+
+    Per step: the observation and the next one, the action, V, the context units, the reward, the true
+    angle and speed (float32), the termination and the mask.
+    """
+    per_step = 4 * (2 * obs_size + 5 + config.context_size) + 2
+    return n * config.capacity * config.max_steps * per_step
 
 # What a stored trial keeps: what the loss reads, plus the true state for the figures (where the env has it).
 TRIAL_KEYS = ("observation", "action", "state_value", "ctrnn_context", ("next", "observation"), ("next", "reward"),
@@ -141,6 +156,8 @@ class BatchedLearners:
         self._kept: list | None = None  # keep_balance: each learner's last balanced (params, Adam moments, trial)
         self._make_populations()
         self._make_loss_and_optimizer()
+        check_memory(database_bytes(config, self.n, obs_size),
+                     f"capacity={config.capacity} ({self.n} learners' databases of {config.max_steps}-step trials)")
         self.buffers = [
             ConsolidationReplayBuffer(capacity=config.capacity, ratio=config.threshold_ratio,
                                       window=config.threshold_window, max_steps=config.max_steps)
@@ -589,6 +606,29 @@ class BatchedLearners:
         module = copy.deepcopy(self.module)
         params.detach().to_module(module.cell, inplace=True)
         return TensorDictSequential(module, copy.deepcopy(self.policy[1]))
+
+    def divergence(self, losses: dict | None = None, *, bound: float = DIVERGENCE_BOUND) -> list[str | None]:
+        """Per learner, why it diverged (``None``: it did not): a non-finite loss term or weight, or a weight beyond ``bound``.
+
+        ``losses`` is an update's ``"losses"`` (each learner's own terms where the native kernels trained it).
+        """
+        out: list[str | None] = [None] * self.n
+        per = (losses or {}).get("per_learner")
+        for k in range(self.n):
+            if per is not None:
+                bad = [name for name, v in per.items() if not bool(torch.isfinite(torch.as_tensor(v[k])).all())]
+                if bad:
+                    out[k] = f"{bad[0]} non-finite"
+                    continue
+            for name, value in self.params.items(True, True):
+                w = value[k].detach()
+                if not bool(torch.isfinite(w).all()):
+                    out[k] = f"weights {name} non-finite"
+                    break
+                if w.numel() and float(w.abs().max()) > bound:
+                    out[k] = f"weights {name} beyond {bound:g} ({float(w.abs().max()):.3g})"
+                    break
+        return out
 
     def state_dict(self) -> dict:
         """Everything a resumed run needs: weights, Adam and lr-schedule state, databases, noise streams, trial count."""

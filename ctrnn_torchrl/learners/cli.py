@@ -1,7 +1,10 @@
-"""The command line shared by the swing-up recipes (``recipes/pendulum_swingup.py``, ``recipes/sweep.py``).
+"""The command line of the swing-up recipes (``ctrnn-swingup``, ``ctrnn-sweep``) and of ``ctrnn-gym``'s learners.
 
 :func:`add_arguments` adds the flags that say *what* to train (``--preset``,
-``--seed(s)``, ``--set``, ``--sweep``, the ablations, the budget) and
+the ablations, ``--sweep``, the budget) beside the run flags every script
+shares (:func:`~ctrnn_torchrl.lifecycle.cli.add_run_arguments`: ``--seed(s)``,
+``--out``, ``--threads``, ``--device``, ``--logger``, ``--checkpoint-every``,
+``--no-progress``, ``--set``: here ``LearnerConfig`` fields), and
 :func:`parse_learners` turns them into a checked ``(config, seeds, overrides,
 names)``: every bad value is an argparse error (exit 2, one line naming the
 flag and the value) before anything is written.
@@ -11,50 +14,21 @@ from __future__ import annotations
 import argparse
 import ast
 import itertools
-import os
-import re
-import shlex
 import sys
-from pathlib import Path
 
+from ..lifecycle.cli import (
+    CommandParser, add_run_arguments, check_out, check_run_arguments, literal, out_problem, parse_assignments,
+    parse_ints, parse_seeds, resume_command, run_seeds,
+)
 from .config import PER_LEARNER, PRESETS, LearnerConfig
 
-__all__ = ["add_arguments", "parse_learners", "parse_seeds", "check_out", "out_problem", "resume_command"]
+__all__ = ["CommandParser", "add_arguments", "add_output_arguments", "check_out", "config_changes", "out_problem",
+           "parse_ints", "parse_learners", "parse_seeds", "resume_command"]
 
-
-def parse_seeds(text: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; duplicates and bad ranges raise ``ValueError``."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        lo, sep, hi = part.strip().partition("-")
-        try:
-            first, last = int(lo), int(hi) if sep else int(lo)
-        except ValueError:
-            raise ValueError(f"not a seed or a range of seeds: {part!r} (expected e.g. 0-4 or 0,2,5)") from None
-        if first < 0 or last < first:
-            raise ValueError(f"a seed range goes from a seed >= 0 up: {part!r}")
-        seeds.extend(range(first, last + 1))
-    duplicates = sorted({s for s in seeds if seeds.count(s) > 1})
-    if duplicates:
-        raise ValueError(f"seed(s) {duplicates} given twice: two learners would be one")
-    return seeds
-
-
-def parse_ints(text: str, *, negative: bool = False) -> list[int]:
-    """An argparse ``type`` for lists of ints: ``"0-2"`` -> [0, 1, 2]; ``"1,3"`` -> [1, 3]; with
-    ``negative``, ``"-1"`` -> [-1] (e.g. an index from the end). A bad item or a descending range is an
-    :class:`argparse.ArgumentTypeError` naming it."""
-    number = r"-?\d+" if negative else r"\d+"
-    out: list[int] = []
-    for part in text.split(","):
-        match = re.fullmatch(rf"\s*({number})\s*(?:-\s*({number})\s*)?", part)
-        if match is None:
-            raise argparse.ArgumentTypeError(f"expected ints and ranges such as 0-2,5, got {text!r}")
-        lo, hi = match.groups()
-        if hi is not None and int(hi) < int(lo):
-            raise argparse.ArgumentTypeError(f"empty range {part!r} in {text!r}")
-        out.extend(range(int(lo), int(hi) + 1) if hi is not None else [int(lo)])
-    return out
+#: The help of ``--set`` in the learners' scripts.
+SET_HELP = "LearnerConfig fields, e.g. epochs=10 lr=0.005 train_on=recent tau=[5,1,1,5,5,5]"
+#: Why the learners' scripts run on the CPU alone (``--device``).
+CPU_ONLY = "the swing-up learners run on the CPU (their native kernels and batched matmuls): use --device cpu"
 
 
 def split_assignment(item: str) -> tuple[str, str]:
@@ -65,13 +39,7 @@ def split_assignment(item: str) -> tuple[str, str]:
     return name, value
 
 
-def _value(text: str):
-    """A Python literal (``0.5``, ``None``, ``True``, ``[5, 1]``), else the text itself (``recent``)."""
-    try:
-        value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-    return list(value) if isinstance(value, tuple) else value
+_value = literal  # the name of earlier versions
 
 
 def _values(text: str) -> list:
@@ -100,92 +68,35 @@ def _coerce(name: str, value):
     return value
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of what to train: preset, seeds, settings, sweep, ablations and the trial budget."""
+def add_arguments(parser: argparse.ArgumentParser, *, out: str) -> None:
+    """The flags of what to train (preset, sweep, ablations, the trial budget) and the shared run flags."""
+    add_run_arguments(parser, out=out, set_help=SET_HELP)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="default", help="settings (default: the best found)")
-    parser.add_argument("--seed", type=int, default=0, help="one seed (ignored with --seeds)")
-    parser.add_argument("--seeds", type=str, default=None, help="several seeds as one batch, e.g. 0-4 or 0,2,5")
     parser.add_argument("--max-trials", type=int, default=3200, help="trials per learner (default 3200)")
     parser.add_argument("--until-balanced", action="store_true",
                         help="stop once every learner's network has balanced the pendulum noise-free")
     parser.add_argument("--until-hold", action="store_true", help="stop once every learner has had a noisy hold")
     parser.add_argument("--no-context", action="store_true", help="ablation: no context units")
     parser.add_argument("--full-observation", action="store_true", help="ablation: observe theta_dot too")
-    parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override config fields")
     parser.add_argument("--sweep", nargs="*", default=[], metavar="NAME=V1,V2",
                         help=f"grid over per-learner settings {PER_LEARNER}, crossed with the seeds")
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of what a run writes and shows: ``--logger``, ``--checkpoint-every``, ``--no-gif``, ``--no-figures``, ``--no-progress``."""
-    from .run import LOGGERS
-
-    parser.add_argument("--logger", choices=LOGGERS, default="csv",
-                        help="TorchRL logger backend (default csv; the others need their package installed, on every "
-                             "machine of a cluster; wandb logs offline, mlflow takes one learner per run or setting)")
-    parser.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
-                        help="seconds between checkpoints (default 60; also at the end and on Ctrl-C)")
+    """The flags of what a swing-up run draws: ``--no-gif``, ``--no-figures``."""
     parser.add_argument("--no-gif", action="store_true", help="do not render each learner's swingup.gif")
     parser.add_argument("--no-figures", action="store_true", help="do not draw the paper's figures per learner")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. for a log file)")
 
 
 def check_output_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """Argparse errors (exit 2) for the flags of :func:`add_output_arguments`."""
-    if not args.checkpoint_every >= 0:
-        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    """Argparse errors (exit 2) for the shared run flags (:func:`~ctrnn_torchrl.lifecycle.cli.check_run_arguments`)."""
+    check_run_arguments(parser, args, cpu_only=CPU_ONLY)
 
 
-def out_problem(path: str | os.PathLike) -> str | None:
-    """Why a run could not write its folder ``path``, in a few words (``None``: it can), changing nothing.
-
-    The folder itself if it exists, else its nearest existing parent: it must be a folder, on a
-    file system that is not mounted read-only, writable by this user.
-
-    Examples:
-        >>> import pathlib, tempfile
-        >>> notes = pathlib.Path(tempfile.mkdtemp()) / "notes.txt"
-        >>> _ = notes.write_text("")
-        >>> out_problem(notes / "run").endswith("notes.txt exists and is not a folder")
-        True
-        >>> out_problem(notes.parent / "new" / "run") is None
-        True
-    """
-    path = Path(path)
-    probe = path.absolute()
-    while not probe.exists() and probe != probe.parent:  # the nearest existing folder, to be written in
-        probe = probe.parent
-    if not probe.is_dir():
-        return f"{probe} exists and is not a folder"
-    try:
-        read_only = bool(os.statvfs(probe).f_flag & os.ST_RDONLY)
-    except (AttributeError, OSError):  # no statvfs (Windows)
-        read_only = False
-    if read_only:
-        return f"{probe} is on a read-only file system"
-    if not os.access(probe, os.W_OK | os.X_OK):
-        return f"{probe} is not writable by this user (permission denied)"
-    return None
-
-
-def check_out(parser: argparse.ArgumentParser, path: str | os.PathLike, flag: str = "--out") -> None:
-    """An argparse error (exit 2) if the run's folder ``path`` cannot be written (:func:`out_problem`)."""
-    problem = out_problem(path)
-    if problem is not None:
-        parser.error(f"{flag} {path}: cannot write the run there: {problem}")
-
-
-def resume_command(script: str | os.PathLike, argv: list[str]) -> str:
-    """The command that runs ``script`` again with ``argv``, for a shell.
-
-    A ``.py`` file runs through ``python`` (relative to here if below here); a
-    console script (``ctrnn-swingup``, ...) by its name.
-    """
-    if not str(script).endswith(".py"):
-        return shlex.join([Path(script).name, *argv])
-    here = Path(script).resolve()
-    shown = os.path.relpath(here)
-    return shlex.join(["python", shown if not shown.startswith("..") else str(here), *argv])
+def config_changes(items, base: LearnerConfig) -> LearnerConfig:
+    """``base`` with ``--set``'s ``NAME=VALUE`` items applied; ``ValueError`` naming the item or the field."""
+    changes = {name: _coerce(name, value) for name, value in parse_assignments(items).items()}
+    return base.replace(**changes)
 
 
 def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
@@ -196,25 +107,14 @@ def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """
     if args.max_trials < 1:
         parser.error(f"--max-trials must be >= 1, got {args.max_trials}")
-    try:
-        seeds = parse_seeds(args.seeds) if args.seeds is not None else [args.seed]
-    except ValueError as err:
-        parser.error(f"--seeds {args.seeds}: {err}")
-    if any(s < 0 for s in seeds):
-        parser.error(f"--seed must be >= 0, got {args.seed}")
-    changes = {}
-    for item in args.set:
-        try:
-            name, text = split_assignment(item)
-        except ValueError as err:
-            parser.error(f"--set: {err}")
-        changes[name] = _coerce(name, _value(text))
+    seeds = run_seeds(parser, args)
+    ablations = {}
     if args.no_context:
-        changes["context_size"] = 0
+        ablations["context_size"] = 0
     if args.full_observation:
-        changes["full_observation"] = True
+        ablations["full_observation"] = True
     try:
-        config = PRESETS[args.preset].replace(**changes)
+        config = config_changes(args.set, PRESETS[args.preset]).replace(**ablations)
     except (ValueError, TypeError) as err:
         parser.error(f"--set {' '.join(args.set)}: {err}")
     k = config.trials_per_update
@@ -246,6 +146,14 @@ def parse_learners(parser: argparse.ArgumentParser, args: argparse.Namespace):
                      f"{len(seeds)} seeds per setting would put two settings in one population: give a multiple "
                      f"of {size} seeds (or --set population_size=1)")
     learner_seeds = [s for _ in settings for s in seeds]
+    from ..lifecycle.limits import check_memory
+    from .batched import database_bytes
+
+    try:  # the databases are allocated whole at the first trial: refuse a size that cannot be, up front
+        check_memory(database_bytes(config, len(learner_seeds), 2 if config.full_observation else 1),
+                     f"capacity={config.capacity} ({len(learner_seeds)} learners' databases of {config.max_steps}-step trials)")
+    except MemoryError as err:
+        parser.error(f"--set: {err}")
     overrides = [o for o in settings for _ in seeds]
     names = [f"seed{s}" + "".join(f"_{k}{_label(v)}" for k, v in o.items()) for s, o in zip(learner_seeds, overrides)]
     if len(set(names)) != len(names):

@@ -7,7 +7,12 @@ from dataclasses import dataclass
 import math
 from types import MappingProxyType
 
+from .._constants import TRIAL_STEPS
+
 __all__ = ["LearnerConfig", "PRESETS", "PER_LEARNER"]
+
+#: The largest finite float32: a setting beyond it would be an infinity in the networks' tensors.
+FLOAT32_MAX = 3.4028234663852886e38
 
 # What each field takes: ("int", low), ("float", low, low_inclusive) for finite numbers, ("bool",),
 # ("choice", values), ("opt", rule) for None or the rule, ("tau",) for a positive number or a list of them.
@@ -33,7 +38,7 @@ def _describe(rule) -> str:
         return f"an int >= {rule[1]}"
     if kind == "float":
         bound = f"{'>=' if rule[2] else '>'} {rule[1]}"
-        upper = f" and <= {rule[3]}" if len(rule) > 3 else ""
+        upper = f" and <= {rule[3]}" if len(rule) > 3 else f" and <= {FLOAT32_MAX:.4g} (the networks' float32)"
         return f"a finite number {bound}{upper}"
     if kind == "bool":
         return "True or False"
@@ -50,6 +55,8 @@ def _ok(rule, value) -> bool:
         return isinstance(value, int) and not isinstance(value, bool) and value >= rule[1]
     if kind == "float":
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        if abs(value) > FLOAT32_MAX:  # every setting ends up in a float32 tensor: beyond this it is inf
             return False
         above = value >= rule[1] if rule[2] else value > rule[1]
         return above and (len(rule) < 4 or value <= rule[3])
@@ -166,7 +173,7 @@ class LearnerConfig:
     failure_penalty_steps: int = 5
     full_observation: bool = False
     angle_mapping: str = "linear"
-    max_steps: int = 120
+    max_steps: int = TRIAL_STEPS
     integrator: str = "rk4"
     keep_robust: bool = False
     population_size: int = 1

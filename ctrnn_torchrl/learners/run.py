@@ -16,13 +16,12 @@ logs are part of the checkpoint: on resume the CSV files are rewritten from it,
 so every update is in them once, whatever moment the previous process was
 killed at. The checkpoint holds no path: a folder moved or copied resumes into
 itself. One process at a time runs in a folder (``run.lock``, see
-:class:`~ctrnn_torchrl.learners.lock.FolderLock`).
+:class:`~ctrnn_torchrl.lifecycle.FolderLock`).
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib.util
 import logging
 import math
 import os
@@ -34,69 +33,30 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import torch
-from torchrl.record.loggers import get_logger
 
-from .._io import WriteError, save_atomically
+from .._io import save_atomically
 from ..analysis.metrics import ROBUST_LAST, ROBUST_STEPS
-from ..analysis.report import LearnerRecord, write_learner_outputs, write_summary
+from ..analysis.report import LEARNER_OUTPUTS, LearnerRecord, write_learner_outputs, write_summary
+from ..lifecycle import FolderInUse, FolderLock, load_file
+from ..lifecycle.run import (
+    LOGGER_PACKAGES, LOGGERS, CheckpointError, CheckpointWriteError, RunInterrupted, RunMismatch, catch_stop_signals,
+    check_logger, close_logger, differences, logger_state, make_logger,
+)
 from ..modules.policy import load_policy, save_policy
 from .batched import BatchedLearners
 from .config import LearnerConfig
-from .lock import FolderInUse, FolderLock
 
 __all__ = ["SwingUpRun", "RunMismatch", "RunInterrupted", "CheckpointError", "CheckpointWriteError", "FolderInUse",
-           "RUN_FORMAT", "LOCK_FILE", "LOGGERS", "LOGGER_PACKAGES", "check_logger"]
+           "RUN_FORMAT", "LOCK_FILE", "LOGGERS", "LOGGER_PACKAGES", "CHECKPOINT_TYPES", "check_logger"]
 
 #: The ``"format"`` entry of a run checkpoint.
 RUN_FORMAT = "ctrnn_torchrl.run/2"
 #: The lock file a run holds in its folder while it runs (one process per folder).
 LOCK_FILE = "run.lock"
-#: The TorchRL logger backends a run writes to (``torchrl.record.loggers.get_logger``).
-LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-#: The package each backend needs beyond torchrl (mlflow: ``mlflow`` or ``mlflow-skinny``).
-LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
-
-
-def check_logger(logger: str, n_learners: int = 1) -> None:
-    """A one-line error if the backend ``logger`` cannot log a run of ``n_learners`` here.
-
-    ``ValueError`` for an unknown backend, or mlflow with more than one learner
-    (TorchRL's ``MLFlowLogger`` logs to the process's one active mlflow run);
-    ``ImportError`` naming the package to install if it is missing.
-    """
-    if logger not in LOGGERS:
-        raise ValueError(f"logger must be one of {LOGGERS}, got {logger!r}.")
-    package = LOGGER_PACKAGES[logger]
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ImportError(f"the {logger} logger needs the package {package!r}, which is not installed "
-                          f"(pip install {package}).")
-    if logger == "mlflow" and n_learners > 1:
-        raise ValueError(f"the mlflow logger logs one learner per process (TorchRL's MLFlowLogger writes to "
-                         f"mlflow's one active run), got {n_learners} learners: use csv, tensorboard or wandb.")
-
+#: The classes of this package a run checkpoint holds (loaded with ``weights_only=True``, nothing else allowed).
+CHECKPOINT_TYPES = (LearnerRecord, LearnerConfig)
 
 _UNREAD = object()
-
-
-class RunMismatch(ValueError):
-    """A checkpoint holds a run of other seeds or settings than the ones asked for."""
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that cannot be read as a run of this package."""
-
-
-class RunInterrupted(Exception):
-    """SIGINT or SIGTERM (``signum``) stopped :meth:`SwingUpRun.finish` between two learners' outputs."""
-
-    def __init__(self, message: str, signum: int) -> None:
-        super().__init__(message)
-        self.signum = signum
-
-
-class CheckpointWriteError(WriteError):
-    """A checkpoint that could not be written (a full disk, ...): the previous one is left as it was, no ``.tmp``."""
-
 
 def _stamp(path: Path):
     """What tells a rewritten file from the one read before: inode, size, mtime."""
@@ -117,31 +77,16 @@ def run_spec(seeds: Sequence[int], names: Sequence[str], config: LearnerConfig, 
     }
 
 
-def _differences(saved: dict, asked: dict) -> list[str]:
-    """Each field where two run specs differ, as ``name: checkpoint X, command Y``."""
-    out = []
-    for key in ("seeds", "names", "overrides"):
-        if saved.get(key) != asked.get(key):
-            out.append(f"{key}: checkpoint {saved.get(key)}, command {asked.get(key)}")
-    a, b = saved.get("config", {}), asked.get("config", {})
-    gone = sorted(set(a) - set(b))
-    if gone:  # a checkpoint of an earlier version, with settings this one no longer has
-        out.append(f"settings this version of ctrnn-torchrl no longer has: {', '.join(gone)} (the checkpoint was "
-                   f"written by an earlier version; resume it with that one)")
-    for field in sorted(set(b) | (set(a) - set(gone))):
-        if a.get(field, "<absent>") != b.get(field, "<absent>"):
-            out.append(f"{field}: checkpoint {a.get(field, '<absent>')!r}, command {b.get(field, '<absent>')!r}")
-    return out
+_differences = differences  # the name of earlier versions
 
 
 def read_checkpoint(path: Path) -> dict:
     """A run checkpoint, or :class:`CheckpointError` naming the file, what is wrong and what to do."""
     advice = f"move {path} aside (or pick another --out) to start the run anew"
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - whatever the file holds, the answer is the same
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {detail[:160]}); {advice}.") from None
+        state = load_file(path, what="checkpoint", allow=CHECKPOINT_TYPES, advice=advice)
+    except ValueError as err:  # unreadable, or refused (it would run code): nothing of it ran
+        raise CheckpointError(str(err).rstrip(".") + ".") from None
     if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{path}: not a run checkpoint of this version (format {found!r}, "
@@ -304,33 +249,19 @@ class SwingUpRun:
             self.records = state["records"]
             wall0 = float(state["wall_s"])
             self.saved_trial = self.learners.trial
-            # the logs of this folder, wherever the checkpoint was written (a moved or copied folder)
-            logger_states = [{**s, "log_dir": str(logs), "exp_name": name} for s, name in zip(state["loggers"], self.names)]
+            logger_states = state["loggers"]
         self.out.mkdir(parents=True, exist_ok=True)
         self.loggers = [self._make_logger(name, s) for name, s in zip(self.names, logger_states)]
         self._open_loggers = list(self.loggers)
         if state is None:  # a run's settings, once: each learner's whole config and its seed
             for lg, cfg, seed in zip(self.loggers, self.learners.configs, self.seeds):
                 lg.log_hparams(hparams(cfg, seed))
-        if state is not None and self.logger_type == "csv":
-            for lg in self.loggers:
-                _rewrite_csv(lg)
         self._start = time.perf_counter() - wall0
         self._last_save = time.perf_counter()
 
     def _make_logger(self, name: str, state: dict | None):
-        kwargs = {}
-        if self.logger_type == "wandb":
-            # one wandb run per learner: by default a second wandb.init in a process finishes the first,
-            # and the later learners' scalars went into the first learner's run
-            kwargs["wandb_kwargs"] = {"mode": "offline", "project": "ctrnn-torchrl", "reinit": "create_new"}
-        if self.logger_type == "mlflow":  # mlflow >= 3.10 refuses the file: store get_logger points it at
-            os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
-        # TorchRL's TensorboardLogger keeps no state but its folder, and restoring that one nests it
-        # (logs/<name>/<name>): a resumed tensorboard log is a new events file in the same folder.
-        if state is not None and self.logger_type in ("csv", "wandb"):
-            return get_logger(self.logger_type, str(self.out / "logs"), name, state_dict=state, **kwargs)
-        return get_logger(self.logger_type, str(self.out / "logs"), name, **kwargs)
+        # the logs of this folder, wherever the checkpoint was written (a moved or copied folder)
+        return make_logger(self.logger_type, self.out / "logs", name, state)
 
     @property
     def wall(self) -> float:
@@ -347,6 +278,7 @@ class SwingUpRun:
         trial = learners.trial
         sigma, lr = learners.sigma(trial), learners.optimizer.param_groups[0]["lr"]  # this update's
         result = learners.update()  # with its noise-free evaluation (evaluate_every_update)
+        self._check_divergence(result)
         evaluation, eval_s = result["evaluation"], result["eval_s"]
         wall = self.wall
         balanced = []
@@ -354,22 +286,44 @@ class SwingUpRun:
         for _, target, source in result.get("exploits", ()):
             self.records[target].record_exploit(learners.trial, self.names[source])
         for k, rec in enumerate(self.records):
+            if rec.diverged is not None:  # its records stop where it diverged
+                balanced.append(False)
+                continue
             rec.record(trial, result, k, wall, collect_s=result["collect_s"], train_s=result["train_s"])
             balanced.append(rec.record_eval(learners.trial, evaluation[k], learners.params[k], wall, eval_s,
                                             robust=None if robust is None else bool(robust[k])))
         extra = update_scalars(result, sigma, lr, learners.schedules.tau_value)
         for lg, rec, more in zip(self.loggers, self.records, extra):
+            if rec.diverged is not None:  # its log stops where it diverged, as its records do
+                continue
             for key, value in {**rec.scalars(), **more}.items():
                 lg.log_scalar(key, value, step=learners.trial)
         result["balanced"] = balanced
         return result
 
+    def _check_divergence(self, result: dict) -> None:
+        """Marks each learner whose loss or weights turned non-finite (or beyond bound) in this update, and says so."""
+        for k, why in enumerate(self.learners.divergence(result.get("losses"))):
+            rec = self.records[k]
+            if why is None or getattr(rec, "diverged", None) is not None:
+                continue
+            rec.diverged = {"trial": self.learners.trial, "cause": why}
+            live = sum(getattr(r, "diverged", None) is None for r in self.records)
+            rest = f"the other {live} go on" if live else "no learner is left: the run stops"
+            _say(f"learner {rec.name} diverged at trial {self.learners.trial} ({why}); its records stop there, no "
+                 f"policy file holds these weights; {rest}", self.progress)
+
+    def live(self) -> list[LearnerRecord]:
+        """The learners that have not diverged."""
+        return [r for r in self.records if getattr(r, "diverged", None) is None]
+
     def done(self, max_trials: int, *, until_balanced: bool = False, until_hold: bool = False) -> bool:
-        if self.learners.trial >= max_trials:
+        live = self.live()
+        if self.learners.trial >= max_trials or not live:
             return True
-        if until_balanced and all(r.learned_balance for r in self.records):
+        if until_balanced and all(r.learned_balance for r in live):
             return True
-        return until_hold and all(r.success for r in self.records)
+        return until_hold and all(r.success for r in live)
 
     def run(self, max_trials: int, *, until_balanced: bool = False, until_hold: bool = False,
             on_update: Callable[[dict], None] | None = None) -> None:
@@ -396,6 +350,8 @@ class SwingUpRun:
             bar = tqdm(initial=min(self.learners.trial, max_trials), total=max_trials, desc="trials per learner")
             redirect = logging_redirect_tqdm(loggers=[logging.getLogger("torchrl")])  # its INFO lines above the bar
         self._stop = self.stopped_by = None
+        if not self.done(max_trials, until_balanced=until_balanced, until_hold=until_hold):
+            self._clear_outputs()  # outputs of an earlier end (a smaller budget) must not look current meanwhile
         restore = self._catch_signals()
         redirect.__enter__()
         saved, whole = False, True  # whole: the state is of whole updates, safe to save
@@ -431,28 +387,17 @@ class SwingUpRun:
             if whole and not saved:  # stopped before the last update's checkpoint, or nothing to do
                 self.save()
 
+    def _clear_outputs(self) -> None:
+        """Removes what :meth:`finish` writes (``summary.md`` first), so that a run training on shows no earlier end."""
+        (self.out / "summary.md").unlink(missing_ok=True)
+        for rec in self.records:
+            target = self.out if len(self.records) == 1 else self.out / rec.name
+            for name in LEARNER_OUTPUTS:
+                (target / name).unlink(missing_ok=True)
+
     def _catch_signals(self) -> Callable[[], None]:
-        """SIGINT and SIGTERM set ``self._stop`` (a second one raises ``KeyboardInterrupt``); returns the undo.
-
-        Only from the main thread (elsewhere, e.g. in a Ray worker, nothing is installed).
-        """
-        def stop(signum, frame):
-            if self._stop is not None:  # a second signal: out now
-                raise KeyboardInterrupt
-            self._stop = signum
-
-        previous = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                previous[sig] = signal.signal(sig, stop)
-            except ValueError:  # not the main thread
-                pass
-
-        def restore() -> None:
-            for sig, handler in previous.items():
-                signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: one set outside Python
-
-        return restore
+        """SIGINT and SIGTERM set ``self._stop`` (a second one raises ``KeyboardInterrupt``); returns the undo."""
+        return catch_stop_signals(lambda signum: setattr(self, "_stop", signum))
 
     def _check_stop(self) -> None:
         if self._stop is not None:
@@ -474,7 +419,7 @@ class SwingUpRun:
             "wall_s": self.wall,
             "logger_type": self.logger_type,
             # no paths: a resume rebuilds the loggers on its own folder's logs/
-            "loggers": [{**lg.state_dict(), "log_dir": "logs"} for lg in self.loggers],
+            "loggers": [logger_state(lg) for lg in self.loggers],
         }
         save_atomically(state, self.checkpoint, what="checkpoint", error=CheckpointWriteError,
                         advice=": free some space (or mend the cause), then run the same command again to resume")
@@ -503,22 +448,26 @@ class SwingUpRun:
             long = learners.evaluate(self.robust_steps)
             last = min(ROBUST_LAST, self.robust_steps)
             for k, rec in enumerate(self.records):
-                rec.record_robust(long[k], last=last)
+                if getattr(rec, "diverged", None) is None:
+                    rec.record_robust(long[k], last=last)
         for k, rec in enumerate(self.records):
             self._check_stop()
             target = self.out if len(self.records) == 1 else self.out / rec.name
-            write_learner_outputs(rec, target, figures_too=self.write_figures)
+            write_learner_outputs(rec, target, figures_too=self.write_figures and bool(rec.returns))
             meta = {"name": rec.name, "seed": rec.seed, "config": dataclasses.asdict(rec.config)}
+            diverged = getattr(rec, "diverged", None) is not None
             final = learners.policy_of(k)
-            save_policy(final, target / "final_policy.pt",
-                        metadata={**meta, "trials": learners.trial, "eval_return": rec.eval_return,
-                                  "balanced": rec.kept_balance})
-            best = learners.policy_from(rec.best_params) if rec.best_params is not None else final
-            save_policy(best, target / "policy.pt",
-                        metadata={**meta, "trials": rec.best_params_trial or learners.trial,
-                                  "eval_return": _finite_or_none(rec.best_eval_return),
-                                  "balanced": rec.learned_balance})
-            if self.gifs:
+            if not diverged:  # a diverged learner's weights are in no policy file
+                save_policy(final, target / "final_policy.pt",
+                            metadata={**meta, "trials": learners.trial, "eval_return": rec.eval_return,
+                                      "balanced": rec.kept_balance})
+            if rec.best_params is not None or not diverged:
+                best = learners.policy_from(rec.best_params) if rec.best_params is not None else final
+                save_policy(best, target / "policy.pt",
+                            metadata={**meta, "trials": rec.best_params_trial or learners.trial,
+                                      "eval_return": _finite_or_none(rec.best_eval_return),
+                                      "balanced": rec.learned_balance})
+            if self.gifs and (target / "policy.pt").exists():
                 from ..analysis.animation import write_swingup_gif
 
                 # the saved file, which carries the learner's name and its env (integrator, observation)
@@ -530,7 +479,7 @@ class SwingUpRun:
         """Closes the loggers and releases the folder's lock (:meth:`finish` does; again a no-op)."""
         loggers, self._open_loggers = self._open_loggers, []
         for lg in loggers:
-            _close(lg)
+            close_logger(lg)
         self._lock.release()
 
     def __enter__(self) -> "SwingUpRun":
@@ -538,6 +487,16 @@ class SwingUpRun:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _say(message: str, progress: bool) -> None:
+    """A line on stderr (above the progress bar, if there is one)."""
+    if progress:
+        from tqdm import tqdm
+
+        tqdm.write(message, file=sys.stderr)
+    else:
+        print(message, file=sys.stderr, flush=True)
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -580,43 +539,3 @@ def update_scalars(result: dict, sigma: torch.Tensor, lr: float, tau_value: torc
                    seconds_train=float(result["train_s"]), seconds_eval=float(result.get("eval_s", 0.0)))
         out.append(row)
     return out
-
-
-def _rewrite_csv(logger) -> None:
-    """Rewrites a TorchRL ``CSVLogger``'s files from its scalars (restored from a checkpoint), atomically."""
-    exp = logger.experiment
-    for fd in list(exp.files.values()):
-        fd.close()
-    exp.files.clear()
-    folder = Path(exp.log_dir) / "scalars"
-    folder.mkdir(parents=True, exist_ok=True)
-    names = set(exp.scalars)
-    for path in folder.glob("*.csv"):
-        if path.stem not in names:
-            path.unlink()
-    for name, rows in exp.scalars.items():
-        path = folder / f"{name}.csv"
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(f"{step},{float(value)}\n" for step, value in rows))
-        os.replace(tmp, path)
-
-
-def _close(logger) -> None:
-    exp = getattr(logger, "experiment", None)
-    for fd in list(getattr(exp, "files", {}).values()):
-        try:
-            fd.close()
-        except Exception:  # noqa: BLE001
-            pass
-    if hasattr(exp, "files"):
-        exp.files.clear()
-    for name in ("close", "finish"):
-        fn = getattr(exp, name, None)
-        if callable(fn):
-            try:
-                fn()
-            except Exception:  # noqa: BLE001
-                pass
-    mlflow = sys.modules.get("mlflow")
-    if mlflow is not None and isinstance(exp, mlflow.ActiveRun):
-        mlflow.end_run()  # the process's one active run: a later run here starts its own

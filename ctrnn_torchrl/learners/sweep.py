@@ -50,9 +50,9 @@ import torch
 
 from .._io import save_atomically
 from ..analysis.report import LearnerRecord, write_summary
+from ..lifecycle import FolderLock, load_file
 from .config import LearnerConfig
-from .lock import FolderLock
-from .run import CheckpointError, RunMismatch, SwingUpRun, _differences, check_logger, run_spec
+from .run import CHECKPOINT_TYPES, CheckpointError, RunMismatch, SwingUpRun, _differences, check_logger, run_spec
 
 __all__ = ["RaySweep", "SweepError", "SweepInterrupted", "SweepTrial", "plan_trials", "train_setting", "SWEEP_FORMAT",
            "EXPERIMENT"]
@@ -174,6 +174,8 @@ def train_setting(config: dict, options: dict) -> None:
     budget = options["budget"]
     torch.set_num_threads(int(options["threads"]))
     folder = Path(options["experiment"]) / label
+    if _records_budget(folder / RECORDS) == dict(budget):  # finished with this budget: nothing to redo
+        return
     run = SwingUpRun(folder, trial.seeds, options["config"], trial.overrides, trial.names, progress=False,
                      **options["run"])
     run.check_resumable()
@@ -190,6 +192,38 @@ def train_setting(config: dict, options: dict) -> None:
                         folder / RECORDS, what="trial's records")
     finally:
         run.close()
+
+
+def _read_records(path: Path) -> dict:
+    """A trial's ``records.pt`` (loaded without running code), or :class:`SweepError` naming it."""
+    try:
+        saved = load_file(path, what="trial's records", allow=CHECKPOINT_TYPES,
+                          advice="delete it and run the sweep again to redo the trial's outputs")
+    except ValueError as err:
+        raise SweepError(str(err)) from None
+    if not isinstance(saved, dict) or saved.get("format") != SWEEP_FORMAT:
+        raise SweepError(f"{path}: not a trial's records of this version (expected format {SWEEP_FORMAT!r}); "
+                         f"delete it and run the sweep again to redo the trial's outputs.")
+    return saved
+
+
+def _records_budget(path: Path) -> dict | None:
+    """The budget a trial's ``records.pt`` was written with (``None``: no such file)."""
+    return _read_records(path).get("budget") if path.exists() else None
+
+
+def _probe(address: str, timeout: float = 10.0) -> None:
+    """``ConnectionError`` in one line if nothing accepts a connection at ``HOST:PORT`` (Ray would retry for minutes)."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or address.startswith(("ray://", "auto")):
+        return  # "auto", a client address, ...: Ray resolves those itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConnectionError(f"no Ray cluster answers at {address} ({err.strerror or type(err).__name__}); start "
+                              f"one there with `ray start --head` or check the address") from None
 
 
 def _last_line(err: BaseException) -> str:
@@ -333,18 +367,47 @@ class RaySweep:
         Raises :class:`SweepError` if a trial did not finish (run again to resume it),
         :class:`SweepInterrupted` if SIGINT or SIGTERM stopped the sweep (Tune's graceful stop: each
         trial keeps its checkpoint; a second signal ends the driver at once), and
-        :class:`~ctrnn_torchrl.learners.lock.FolderInUse` if another driver runs in ``out``.
+        :class:`~ctrnn_torchrl.lifecycle.FolderInUse` if another driver runs in ``out``.
         """
-        self._lock.acquire()
-        try:
-            return self._fit(address=address, num_cpus=num_cpus)
-        finally:
-            self._lock.release()
+        import ray
 
-    def _fit(self, *, address: str | None, num_cpus: int | None) -> str:
+        self._lock.check_free()  # a second driver is refused before Ray is asked
+        started = self._connect(ray, address, num_cpus)  # before the lock is taken: a cluster not reached leaves no file
+        try:
+            self._lock.acquire()
+            try:
+                return self._fit()
+            finally:
+                self._lock.release()
+        finally:
+            if started:
+                ray.shutdown()
+
+    @staticmethod
+    def _connect(ray, address: str | None, num_cpus: int | None) -> bool:
+        """Starts a local Ray or joins the cluster at ``address``; whether it started one (to shut it down).
+
+        Raises ``ConnectionError`` in one line if no cluster answers at ``address``.
+        """
+        if ray.is_initialized():
+            return False
+        if address is None:
+            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False)  # a new one, not a running one
+            return True
+        _probe(address)
+        try:
+            ray.init(address=address)
+        except Exception as err:  # noqa: BLE001 - Ray's own text (about tokens, GCS, ...) says little here
+            if ray.is_initialized():
+                ray.shutdown()
+            raise ConnectionError(f"no Ray cluster answers at {address} ({type(err).__name__}); start one there "
+                                  f"with `ray start --head` or check the address") from None
+        return True
+
+    def _fit(self) -> str:
         if self._saved is None and self.sweep_file.exists():
             self.check_resumable()
-        import ray
         from ray import tune
 
         os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
@@ -358,27 +421,22 @@ class RaySweep:
             received.append(signum)
             os.kill(os.getpid(), signal.SIGUSR1)
 
-        started = False
-        if not ray.is_initialized():
-            if address is None:
-                os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-                ray.init(address="local", num_cpus=num_cpus, include_dashboard=False)  # a new one, not a running one
-            else:
-                ray.init(address=address)
-            started = True
         previous = False
         if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGUSR1"):
             previous = signal.signal(signal.SIGTERM, on_sigterm)  # after ray.init, whose core sets its own
         try:
             restore = self._saved is not None and tune.Tuner.can_restore(self.experiment)
-            budget_changed = self._saved is not None and self._saved["budget"] != self.budget
+            # a finished trial runs again where its records are not this budget's: a larger budget, or
+            # records.pt deleted (the trial then resumes from its checkpoint and writes them again)
+            redo = self._saved is not None and (self._saved["budget"] != self.budget
+                                                or not all(self._finished(t.label) for t in self.trials))
             self._write_sweep_file()
             trainable = tune.with_resources(tune.with_parameters(train_setting, options=self._options()),
                                             {"cpu": self.threads})
             if restore:
                 kind = tune.ResumeConfig.ResumeType
                 # a trial has no Tune checkpoint: resumed, Tune runs train_setting again, which resumes from checkpoint.pt
-                resume = tune.ResumeConfig(finished=kind.RESUME if budget_changed else kind.SKIP,
+                resume = tune.ResumeConfig(finished=kind.RESUME if redo else kind.SKIP,
                                            unfinished=kind.RESUME, errored=kind.RESUME)
                 tuner = tune.Tuner.restore(str(self.experiment), trainable, _resume_config=resume)
             else:
@@ -395,8 +453,6 @@ class RaySweep:
         finally:
             if previous is not False:  # None: a handler not set from Python (Ray's core): the default
                 signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
-            if started:
-                ray.shutdown()
         errors = [f"{r.path}: {_last_line(r.error)}" for r in results if r.error is not None]
         if errors:
             raise SweepError(f"{len(errors)} of {len(self.trials)} trials failed (run the same command again to "
@@ -414,10 +470,7 @@ class RaySweep:
 
     def _finished(self, label: str) -> bool:
         """Whether the trial of ``label`` finished with this sweep's budget (its records written for it)."""
-        path = self.trial_folder(label) / RECORDS
-        if not path.exists():
-            return False
-        return torch.load(path, map_location="cpu", weights_only=False).get("budget") == self.budget
+        return _records_budget(self.trial_folder(label) / RECORDS) == self.budget
 
     # ------------------------------------------------------------------ outputs
     def records(self) -> list[LearnerRecord]:
@@ -427,7 +480,7 @@ class RaySweep:
             path = self.trial_folder(t.label) / RECORDS
             if not path.exists():
                 raise SweepError(f"{path}: missing; the trial {t.label!r} has not finished (run the sweep again).")
-            saved = torch.load(path, map_location="cpu", weights_only=False)
+            saved = _read_records(path)
             if saved.get("budget") != self.budget:
                 raise SweepError(f"{path}: the trial {t.label!r} finished with the budget {saved.get('budget')}, not "
                                  f"{self.budget} (run the sweep again to continue it).")

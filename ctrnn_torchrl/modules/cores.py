@@ -1,17 +1,28 @@
-"""Recurrent cores for agents on POMDPs: the CTRNN, TorchRL's GRU and LSTM, built by one call with the same keys.
+"""The memories of the agents, one registry: the CTRNN, TorchRL's GRU and LSTM, a memoryless MLP, and yours.
 
-The PPO and SAC recipes give their actor and critic a core each; this is where
-the three kinds are made alike: each reads ``in_key`` (and ``"is_init"``), writes
-``out_key`` (the features a head reads) and keeps its state under
-``f"{prefix}_state"`` (the LSTM: ``f"{prefix}_h"`` and ``f"{prefix}_c"``), so that a
+The PPO and SAC agents give their actor and critic a core each, built by
+:func:`make_core` from a name in the registry. Every core reads ``in_key``
+(and ``"is_init"``), writes ``out_key`` (the features a head reads) and keeps
+its state under ``f"{prefix}_..."`` keys, so that a
 :class:`~torchrl.envs.TensorDictPrimer` from ``core.make_tensordict_primer()``
-carries it in an env.
+carries it in an env. A new core is one function and one
+:func:`register_core` call: the agents build it by its name, read its
+settings from ``--set`` (checked against the ones it registers) and never test
+a core by name.
+
+Examples:
+    >>> sorted(core_names())
+    ['ctrnn', 'gru', 'lstm', 'mlp']
+    >>> get_core("gru").recurrent, get_core("mlp").recurrent
+    (True, False)
 """
 from __future__ import annotations
 
 import ast
+import dataclasses
 import math
-from typing import Sequence
+from types import MappingProxyType
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
@@ -19,20 +30,117 @@ from torchrl.modules import GRUModule, LSTMModule
 
 from .ctrnn import CTRNNModule
 
-__all__ = ["CORES", "CTRNN_DEFAULTS", "KINDS", "SET_HELP", "core_parameters", "init_ctrnn", "make_core", "parse_ctrnn_settings", "tau_spread"]
+__all__ = ["CORES", "CTRNN_DEFAULTS", "Core", "KINDS", "SET_HELP", "core_names", "core_parameters", "get_core",
+           "init_ctrnn", "make_core", "parse_core_settings", "parse_ctrnn_settings", "register_core", "tau_spread"]
 
-#: The recurrent kinds :func:`make_core` builds.
-CORES = ("ctrnn", "gru", "lstm")
-#: All kinds: the recurrent cores and ``"mlp"``, a memoryless layer (the fully observed reference).
-KINDS = CORES + ("mlp",)
 
-#: The CTRNN's settings as a memory (``make_core(..., ctrnn=...)`` overrides them): tau in control
-#: steps (one value, or one per unit), learnt or not, the gain psi of Eq. 9, and the init gain of
-#: :func:`init_ctrnn` (0: the cell's own init), and whether the features are centred
-#: (``CTRNNModule(centred=True)``: the activations minus 0.5, zero after a reset).
-CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0, "centred": False}
-#: The recipes' ``--set`` help: each of :data:`CTRNN_DEFAULTS` as :func:`parse_ctrnn_settings` reads it.
-SET_HELP = "CTRNN settings: tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, init_gain=4, centred=True"
+@dataclasses.dataclass(frozen=True)
+class Core:
+    """A registered memory: how to build it, its settings with their defaults, how to check them.
+
+    Attributes:
+        name: the name agents and ``--core`` know it by.
+        build: ``build(input_size, hidden_size, *, prefix, in_key, out_key, **settings)`` -> the module.
+        settings: the settings ``build`` takes, with their defaults (``--set NAME=VALUE`` changes them).
+        check: ``check(settings, hidden_size)`` -> the settings checked and normalised (``ValueError``
+            naming the bad one); default: only the names are checked.
+        recurrent: whether it keeps a state (an MLP does not: no primer, no burn-in).
+        label: how tables and titles name it (``"CTRNN"``).
+        describe: ``describe(module)`` -> what a run's ``metrics.json`` records of a trained core (e.g.
+            learnt time constants); default: nothing.
+    """
+
+    name: str
+    build: Callable[..., TensorDictModuleBase]
+    settings: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    check: Callable[[dict, int], dict] | None = None
+    recurrent: bool = True
+    label: str = ""
+    describe: Callable[[TensorDictModuleBase], dict] | None = None
+
+
+_REGISTRY: dict[str, Core] = {}
+
+
+def register_core(name: str, build: Callable[..., TensorDictModuleBase], *, settings: Mapping[str, Any] | None = None,
+                  check: Callable[[dict, int], dict] | None = None, recurrent: bool = True, label: str | None = None,
+                  describe: Callable[[TensorDictModuleBase], dict] | None = None, replace: bool = False) -> Core:
+    """Registers a core under ``name`` (see :class:`Core`); ``replace=True`` to register a name again.
+
+    Examples:
+        >>> from tensordict.nn import TensorDictModule
+        >>> def relu_layer(input_size, hidden_size, *, prefix, in_key, out_key, slope=0.0):
+        ...     layer = torch.nn.Sequential(torch.nn.Linear(input_size, hidden_size), torch.nn.LeakyReLU(slope))
+        ...     return TensorDictModule(layer, [in_key], [out_key])
+        >>> _ = register_core("leaky", relu_layer, settings={"slope": 0.0}, recurrent=False)
+        >>> make_core("leaky", 3, 8, prefix="actor", settings={"slope": 0.1}).out_keys
+        ['actor_embed']
+        >>> unregister_core("leaky")
+    """
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"a core's name is an identifier (it names folders and flags), got {name!r}.")
+    if name in _REGISTRY and not replace:
+        raise ValueError(f"a core named {name!r} is registered already (replace=True to register it again).")
+    core = Core(name, build, MappingProxyType(dict(settings or {})), check, bool(recurrent), label or name.upper(),
+                describe)
+    _REGISTRY[name] = core
+    return core
+
+
+def unregister_core(name: str) -> None:
+    """Removes a core from the registry (a no-op for a name not registered)."""
+    _REGISTRY.pop(name, None)
+
+
+def get_core(name: str) -> Core:
+    """The registered core ``name``, or a ``ValueError`` listing the registered ones."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"no core named {name!r}; registered: {', '.join(core_names())}.") from None
+
+
+def core_names(*, recurrent: bool | None = None) -> tuple[str, ...]:
+    """The registered cores' names (only the recurrent ones, or only the others, if ``recurrent`` is given)."""
+    return tuple(n for n, c in _REGISTRY.items() if recurrent is None or c.recurrent == recurrent)
+
+
+def parse_core_settings(kind: str, items: Sequence[str] | Mapping[str, Any], hidden: int,
+                        base: Mapping[str, Any] | None = None) -> dict:
+    """The settings of core ``kind``: its defaults, changed by ``base`` (a task's), then by ``items`` (``--set``).
+
+    ``items`` are ``NAME=VALUE`` texts (Python literals) or a mapping. An unknown
+    name, or a value the core's ``check`` refuses, is a ``ValueError`` naming it.
+
+    Examples:
+        >>> parse_core_settings("ctrnn", ["tau=5", "centred=True"], 64)["tau"]
+        5.0
+        >>> parse_core_settings("gru", [], 64)
+        {}
+    """
+    core = get_core(kind)
+    if isinstance(items, Mapping):
+        given = dict(items)
+    else:
+        given = {}
+        for item in items:
+            name, sep, text = item.partition("=")
+            if not sep or not name:
+                raise ValueError(f"expected NAME=VALUE, got {item!r}")
+            if name in given:
+                raise ValueError(f"{name} is set twice: set it once")
+            try:
+                given[name] = ast.literal_eval(text)
+            except (ValueError, SyntaxError, MemoryError, RecursionError):
+                raise ValueError(f"{name}: not a Python literal: {text!r}") from None
+    out = dict(core.settings)
+    for source in (dict(base or {}), given):
+        unknown = sorted(set(source) - set(core.settings))
+        if unknown:
+            known = ", ".join(core.settings) or "none"
+            raise ValueError(f"the {kind} core has no setting {', '.join(unknown)} (its settings: {known})")
+        out.update(source)
+    return core.check(out, hidden) if core.check is not None else out
 
 
 def make_core(
@@ -43,9 +151,10 @@ def make_core(
     prefix: str,
     in_key="observation",
     out_key=None,
-    ctrnn: dict | None = None,
+    settings: Mapping[str, Any] | None = None,
+    ctrnn: Mapping[str, Any] | None = None,
 ) -> TensorDictModuleBase:
-    """One recurrent core of ``hidden_size`` units.
+    """One core of the registry, ``kind``, of ``hidden_size`` units (:func:`register_core`).
 
     ``"gru"``: :class:`~torchrl.modules.GRUModule` (``h`` of ``hidden_size``);
     ``"lstm"``: :class:`~torchrl.modules.LSTMModule` (``h`` and ``c``);
@@ -53,19 +162,20 @@ def make_core(
     leaky output units, all fed back through a hidden layer of ``hidden_size``
     sigmoid units and no context units (``CTRNNModule(input_size, H, 0, H,
     feedback=range(H))``), with the settings :data:`CTRNN_DEFAULTS` updated by
-    ``ctrnn``; it runs sequences in its fused BPTT (``fused=True``);
+    ``settings``; it runs sequences in its fused BPTT (``fused=True``);
     ``"mlp"``: no memory, ``Linear(input_size, H)`` and a ReLU (no state, no primer).
 
     Args:
-        kind: one of :data:`KINDS`.
+        kind: a registered core's name (:func:`core_names`).
         input_size: the size of ``in_key``'s last dim.
-        hidden_size: recurrent units.
+        hidden_size: units.
 
     Keyword Args:
         prefix: names the state keys and, by default, the output ``f"{prefix}_embed"``.
         in_key: the input. Defaults to ``"observation"``.
         out_key: the features written. Defaults to ``f"{prefix}_embed"``.
-        ctrnn: CTRNN settings (keys of :data:`CTRNN_DEFAULTS`), for ``kind="ctrnn"`` only.
+        settings: the core's settings (:func:`parse_core_settings` checks them); ``ctrnn`` is the
+            earlier name of the CTRNN's.
 
     Examples:
         >>> core = make_core("ctrnn", 2, 8, prefix="actor")
@@ -74,30 +184,50 @@ def make_core(
         >>> make_core("lstm", 2, 8, prefix="critic").out_keys
         ['critic_embed', ('next', 'critic_h'), ('next', 'critic_c')]
     """
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}.")
-    if ctrnn and kind != "ctrnn":
-        raise ValueError(f"ctrnn settings apply to kind='ctrnn' only, got kind={kind!r}.")
+    core = get_core(kind)
+    given = dict(settings if settings is not None else (ctrnn or {}))
+    if given and not core.settings:
+        raise ValueError(f"the {kind} core takes no settings, got {sorted(given)}.")
+    checked = parse_core_settings(kind, given, hidden_size)
     out_key = f"{prefix}_embed" if out_key is None else out_key
+    return core.build(input_size, hidden_size, prefix=prefix, in_key=in_key, out_key=out_key, **checked)
+
+
+def _mlp(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key) -> TensorDictModuleBase:
+    return TensorDictModule(torch.nn.Sequential(torch.nn.Linear(input_size, hidden_size), torch.nn.ReLU()),
+                            [in_key], [out_key])
+
+
+def _gru(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key) -> TensorDictModuleBase:
+    return GRUModule(input_size=input_size, hidden_size=hidden_size, in_keys=[in_key, f"{prefix}_state", "is_init"],
+                     out_keys=[out_key, ("next", f"{prefix}_state")])
+
+
+def _lstm(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key) -> TensorDictModuleBase:
+    return LSTMModule(input_size=input_size, hidden_size=hidden_size,
+                      in_keys=[in_key, f"{prefix}_h", f"{prefix}_c", "is_init"],
+                      out_keys=[out_key, ("next", f"{prefix}_h"), ("next", f"{prefix}_c")])
+
+
+def _ctrnn(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key, tau, learn_tau, psi, init_gain,
+           centred) -> TensorDictModuleBase:
     h = hidden_size
-    if kind == "mlp":
-        return TensorDictModule(torch.nn.Sequential(torch.nn.Linear(input_size, h), torch.nn.ReLU()), [in_key], [out_key])
-    if kind == "gru":
-        return GRUModule(input_size=input_size, hidden_size=h, in_keys=[in_key, f"{prefix}_state", "is_init"],
-                         out_keys=[out_key, ("next", f"{prefix}_state")])
-    if kind == "lstm":
-        return LSTMModule(input_size=input_size, hidden_size=h, in_keys=[in_key, f"{prefix}_h", f"{prefix}_c", "is_init"],
-                          out_keys=[out_key, ("next", f"{prefix}_h"), ("next", f"{prefix}_c")])
-    unknown = set(ctrnn or {}) - set(CTRNN_DEFAULTS)
-    if unknown:
-        raise ValueError(f"unknown CTRNN settings {sorted(unknown)}; known: {', '.join(CTRNN_DEFAULTS)}.")
-    c = {**CTRNN_DEFAULTS, **(ctrnn or {})}
-    core = CTRNNModule(input_size, h, 0, h, feedback=range(h), tau=c["tau"], learn_tau=c["learn_tau"], psi=c["psi"],
+    core = CTRNNModule(input_size, h, 0, h, feedback=range(h), tau=tau, learn_tau=learn_tau, psi=psi,
                        in_key=in_key, out_key=out_key, context_key=None, recurrent_state=f"{prefix}_state", fused=True,
-                       centred=c["centred"])
-    if c["init_gain"] > 0:
-        init_ctrnn(core.cell, c["init_gain"])
+                       centred=centred)
+    if init_gain > 0:
+        init_ctrnn(core.cell, init_gain)
     return core
+
+
+#: The CTRNN's settings as a memory (``make_core(..., settings=...)`` overrides them): tau in control
+#: steps (one value, or one per unit), learnt or not, the gain psi of Eq. 9, and the init gain of
+#: :func:`init_ctrnn` (0: the cell's own init), and whether the features are centred
+#: (``CTRNNModule(centred=True)``: the activations minus 0.5, zero after a reset).
+CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0, "centred": False}
+#: The agents' ``--set`` help: the registered cores' settings.
+SET_HELP = ("the core's settings, e.g. for the CTRNN tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, "
+            "init_gain=4, centred=True")
 
 
 def init_ctrnn(cell, gain: float) -> None:
@@ -134,45 +264,46 @@ def tau_spread(hidden: int, low: float, high: float) -> list[float]:
     return [float(f"{low * (high / low) ** (i / (hidden - 1)):.3f}") for i in range(hidden)]
 
 
-def parse_ctrnn_settings(items: Sequence[str], hidden: int, base: dict | None = None) -> dict:
-    """``["tau=5", "learn_tau=True", "tau=[1,2,...]"]`` (a recipe's ``--set``) -> ``CTRNN_DEFAULTS`` changed (ValueError on bad input).
+def _check_ctrnn(settings: dict, hidden: int) -> dict:
+    """The CTRNN's settings checked and normalised (floats, one tau or one per unit); ``ValueError`` naming the bad one."""
+    out = dict(settings)
+    for name in ("learn_tau", "centred"):
+        if not isinstance(out[name], bool):
+            raise ValueError(f"{name}: expected True or False, got {out[name]!r}")
+    values = list(out["tau"]) if isinstance(out["tau"], (list, tuple)) else [out["tau"]]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 1 for v in values):
+        raise ValueError(f"tau: expected numbers >= 1 (control steps), got {out['tau']!r}")
+    if len(values) not in (1, hidden):
+        raise ValueError(f"tau: expected one value or one per unit ({hidden} units), got {len(values)}")
+    out["tau"] = float(values[0]) if len(values) == 1 else [float(v) for v in values]
+    for name, low, strict in (("psi", 0.0, True), ("init_gain", 0.0, False)):
+        v = out[name]
+        number = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not number or not (v > low if strict else v >= low) or v > 1e3:
+            raise ValueError(f"{name}: expected a finite number {'>' if strict else '>='} {low:g} and <= 1000, got {v!r}")
+        out[name] = float(v)
+    if out["learn_tau"] and min(values) <= 1:
+        raise ValueError("learn_tau=True needs every starting tau > 1 (the CTRNN's dt)")
+    return out
 
-    ``base`` (a task's own settings) changes the defaults before ``items`` do.
+
+def parse_ctrnn_settings(items: Sequence[str], hidden: int, base: dict | None = None) -> dict:
+    """``["tau=5", "learn_tau=True"]`` (``--set``) -> ``CTRNN_DEFAULTS`` changed: :func:`parse_core_settings` of ``"ctrnn"``.
 
     Example:
         >>> parse_ctrnn_settings(["tau=5", "learn_tau=True"], 64) == {**CTRNN_DEFAULTS, "tau": 5.0, "learn_tau": True}
         True
     """
-    out = {**CTRNN_DEFAULTS, **(base or {})}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or name not in CTRNN_DEFAULTS:
-            raise ValueError(f"expected NAME=VALUE with NAME one of {', '.join(CTRNN_DEFAULTS)}, got {item!r}")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            raise ValueError(f"{name}: not a Python literal: {text!r}") from None
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if name in ("learn_tau", "centred"):
-            if not isinstance(value, bool):
-                raise ValueError(f"{name}: expected True or False, got {text!r}")
-        elif name == "tau":
-            values = list(value) if isinstance(value, (list, tuple)) else [value]
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 1
-                       for v in values):
-                raise ValueError(f"tau: expected numbers >= 1 (control steps), got {text!r}")
-            if len(values) not in (1, hidden):
-                raise ValueError(f"tau: expected one value or one per unit (--hidden {hidden}), got {len(values)}")
-            value = float(values[0]) if len(values) == 1 else [float(v) for v in values]
-        elif name == "psi":
-            if not number or not value > 0:
-                raise ValueError(f"psi: expected a number > 0, got {text!r}")
-            value = float(value)
-        elif not number or not value >= 0:  # init_gain
-            raise ValueError(f"init_gain: expected a number >= 0, got {text!r}")
-        else:
-            value = float(value)
-        out[name] = value
-    if out["learn_tau"] and min(out["tau"] if isinstance(out["tau"], list) else [out["tau"]]) <= 1:
-        raise ValueError("learn_tau=True needs every starting tau > 1 (the CTRNN's dt)")
-    return out
+    return parse_core_settings("ctrnn", items, hidden, base)
+
+
+register_core("ctrnn", _ctrnn, settings=CTRNN_DEFAULTS, check=_check_ctrnn, label="CTRNN",
+              describe=lambda core: {"tau": core.cell.tau.detach().tolist()})
+register_core("gru", _gru, label="GRU")
+register_core("lstm", _lstm, label="LSTM")
+register_core("mlp", _mlp, recurrent=False, label="MLP")
+
+#: The recurrent cores registered with the package (:func:`core_names` lists the registry as it is now).
+CORES = ("ctrnn", "gru", "lstm")
+#: The package's cores: the recurrent ones and ``"mlp"``, a memoryless layer (the fully observed reference).
+KINDS = CORES + ("mlp",)

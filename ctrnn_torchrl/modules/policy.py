@@ -8,6 +8,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from .._io import save_atomically
+from ..lifecycle.files import load_file, non_finite
 from .cell import CTRNNCell
 from .ctrnn import CTRNNModule
 from .head import ActorCriticHead
@@ -35,6 +36,7 @@ def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metada
             f"save_policy expects TensorDictSequential(CTRNNModule, ActorCriticHead, ...), "
             f"got {type(module).__name__}, {type(head).__name__}."
         )
+    _refuse_non_finite(module.cell.state_dict(), path, "write")
     cell = module.cell
     state = {
         "format": POLICY_FORMAT,
@@ -56,17 +58,29 @@ def save_policy(policy: TensorDictSequential, path: str | os.PathLike, *, metada
 
 
 def save_agent_policy(policy, spec: dict, path: str | os.PathLike, *, metadata: dict | None = None) -> None:
-    """Writes an agent recipe's actor (:func:`~ctrnn_torchrl.modules.agents.actor_from_spec` of ``spec``) and its weights.
+    """Writes an agent's noise-free policy (:func:`~ctrnn_torchrl.modules.agents.policy_from_spec` of ``spec``) and its weights.
 
-    ``spec`` is what rebuilds the actor (the memory kind, sizes, action range,
-    CTRNN settings); ``metadata`` what a reader needs besides (the task, the
+    ``policy`` is the module (or its ``state_dict``); ``spec`` what rebuilds it
+    (the memory kind, sizes, action, the core's settings, a frozen observation
+    normalisation); ``metadata`` what a reader needs besides (the task, the
     seed, ``"config"`` for the swing-up env, ``"memory_key"``: the features
-    the GIF's memory trace reads). :func:`load_policy` reads it back. Written atomically.
+    the GIF's memory trace reads). :func:`load_policy` reads it back. Written
+    atomically; a policy whose weights are not finite is refused (``ValueError``).
     """
+    weights = policy if isinstance(policy, dict) else policy.state_dict()
+    _refuse_non_finite(weights, path, "write")
     state = {"format": AGENT_FORMAT, "spec": dict(spec),
-             "weights": {k: v.detach().clone() for k, v in policy.state_dict().items()},
+             "weights": {k: v.detach().clone() for k, v in weights.items()},
              "metadata": dict(metadata or {})}
     save_atomically(state, Path(path), what="policy file")
+
+
+def _refuse_non_finite(weights: dict, path, verb: str) -> None:
+    """``ValueError`` naming the weights that hold a NaN or an infinity: no policy file holds a diverged network."""
+    bad = non_finite(weights)
+    if bad:
+        raise ValueError(f"{path}: refusing to {verb} a policy whose weights are not finite ({', '.join(bad[:4])}"
+                         f"{', ...' if len(bad) > 4 else ''}): the network diverged.")
 
 
 def shipped_policies() -> dict[str, Path]:
@@ -114,7 +128,9 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
         13
 
     Raises:
-        ValueError: naming the file, if it is not a policy file of this package.
+        ValueError: naming the file, if it is not a policy file of this package, if its weights are not
+            finite (a diverged network), or if loading it would run code (it is read with
+            ``weights_only=True``: :class:`~ctrnn_torchrl.lifecycle.UnsafeFile`, nothing of it runs).
     """
     shipped = shipped_policies()
     if isinstance(path, str) and path in shipped and not Path(path).exists():
@@ -122,19 +138,37 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
     path = Path(path)
     if not path.exists():
         raise ValueError(f"{path}: no such policy file, nor a shipped policy (shipped: {', '.join(sorted(shipped))}).")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001
-        raise ValueError(f"{path}: not a readable policy file ({type(err).__name__}: {err}).") from None
+    state = load_file(path, what="policy file")  # weights_only: nothing in the file runs (UnsafeFile, a ValueError)
     if isinstance(state, dict) and state.get("format") == AGENT_FORMAT:
-        from .agents import actor_from_spec
+        from .agents import policy_from_spec
 
-        policy = actor_from_spec(state["spec"])
-        policy.load_state_dict(state["weights"])
-        policy.metadata = state["metadata"]
+        if not isinstance(state.get("spec"), dict) or not isinstance(state.get("weights"), dict):
+            raise ValueError(f"{path}: an agent policy file without its spec or weights.")
+        _refuse_non_finite(state["weights"], path, "load")
+        try:
+            policy = policy_from_spec(state["spec"])
+            policy.load_state_dict(state["weights"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            detail = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            raise ValueError(f"{path}: an agent policy file that does not build ({type(err).__name__}: "
+                             f"{detail[:160]}).") from None
+        policy.metadata = state.get("metadata", {})
         return policy
     if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: not a ctrnn_torchrl policy file (no format {POLICY_FORMAT!r} or {AGENT_FORMAT!r}).")
+    missing = [k for k in ("cell", "weights", "module_keys", "head") if not isinstance(state.get(k), dict)]
+    if missing:
+        raise ValueError(f"{path}: a policy file without {', '.join(missing)}.")
+    _refuse_non_finite(state["weights"], path, "load")
+    try:
+        return _learner_policy(state)
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, StopIteration) as err:
+        detail = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ValueError(f"{path}: a policy file that does not build ({type(err).__name__}: {detail[:160]}).") from None
+
+
+def _learner_policy(state: dict) -> TensorDictSequential:
+    """The ``TensorDictSequential(CTRNNModule, ActorCriticHead)`` a learner's policy file holds."""
     c = state["cell"]
     cell = CTRNNCell(
         c["input_size"], c["hidden_size"], c["context_size"], c["output_size"], tau=c["tau"],
@@ -155,5 +189,5 @@ def load_policy(path: str | os.PathLike) -> TensorDictSequential:
         **({"prediction_key": prediction[0]} if prediction else {}),
     )
     policy = TensorDictSequential(module, head)
-    policy.metadata = state["metadata"]
+    policy.metadata = state.get("metadata", {})
     return policy

@@ -21,7 +21,7 @@ from torchrl.objectives import SACLoss
 
 from ..data.slices import MASK_KEY
 
-__all__ = ["RecurrentSACLoss", "scan_core", "state_keys"]
+__all__ = ["RecurrentSACLoss", "sb3_target_entropy", "scan_core", "state_keys"]
 
 
 def state_keys(core: TensorDictModuleBase) -> list:
@@ -177,3 +177,18 @@ class RecurrentSACLoss(SACLoss):
         td = tensordict.clone(False)
         td.set(self._q_key, td.get(self._q_key).detach())
         return super().actor_loss(td)
+
+
+def sb3_target_entropy(spec: Bounded) -> float:
+    """sb3's SAC target entropy, ``-dim(A)`` on the action box scaled to ``[-1, 1]``, in the nats of ``spec``'s box.
+
+    TorchRL's ``TanhNormal`` on ``[low, high]`` scores the entropy on the box, ``sum(log((high - low) / 2))``
+    nats above sb3's ``[-1, 1]``.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> round(sb3_target_entropy(Bounded(-2.0, 2.0, shape=(1,))), 4)  # -1 + log 2
+        -0.3069
+    """
+    half = (spec.space.high - spec.space.low) / 2
+    return float(-half.numel() + half.log().sum())

@@ -18,8 +18,14 @@ mid-range action (no torque) for reference. ``metrics.json`` and
 ``summary.md`` report returns on Gymnasium's own reward scale (the reward map
 undone) and the environment steps used; ``logs/`` holds one CSV log per learner.
 
-    python recipes/gym_pomdp.py --seeds 0-2 --max-trials 300 --out runs/gym_pomdp
-    python recipes/gym_pomdp.py --seeds 0 --max-trials 50 --set epochs=10 lr=0.005 --out runs/try
+    ctrnn-gym --seeds 0-2 --max-trials 300 --out runs/gym_pomdp
+    ctrnn-gym --seeds 0 --max-trials 50 --set epochs=10 lr=0.005 --out runs/try
+
+One process at a time runs in a folder (``run.lock``); a run started again in a
+folder of a run with other settings is refused, naming them; the same
+command runs it again from the start (this recipe keeps no checkpoint), its
+logs rewritten, never appended to. Ctrl-C or SIGTERM stops it after the
+trial under way, writing nothing more (exit 130 / 143).
 
 Another task needs a box observation whose visible entries have finite bounds,
 a one-dimensional box action and ``--reward-range=LOW,HIGH`` of its per-step
@@ -29,11 +35,11 @@ over-rotation penalty); for a task that terminates on success, pass
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
-import json
+import shutil
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -43,12 +49,14 @@ from tqdm import tqdm
 
 from torchrl.data import Bounded
 from torchrl.envs import RewardScaling, TransformedEnv
-from torchrl.record.loggers import CSVLogger
 
 from ..analysis.metrics import trial_mask
 from ..envs import REWARD_RANGES, check_hide, gym_spec, make_gym_env
 from ..learners import BatchedLearners, LearnerConfig
-from ..learners.cli import check_out, parse_ints
+from ..learners.cli import CPU_ONLY, SET_HELP, config_changes
+from ..lifecycle import FolderInUse, FolderLock, RunMismatch, catch_stop_signals, differences, read_json, write_json
+from ..lifecycle.cli import CommandParser, add_run_arguments, check_out, check_run_arguments, run_seeds, signed_ints
+from ..lifecycle.run import close_logger, make_logger
 
 #: The published recurrent baseline on the same task (rl-baselines3-zoo, benchmark.md).
 ANCHOR = {
@@ -183,68 +191,39 @@ def write_summary(metrics: dict, path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
-#: Ints and ranges that may be negative (an index from the end, as --hide -1).
-_signed_ints = functools.partial(parse_ints, negative=True)
-
-
 def parse_set(items: Sequence[str]) -> dict:
-    """``["epochs=10", "train_on=recent", "threshold_window=None"]`` -> LearnerConfig changes.
-
-    A bad item is a ``ValueError`` naming it.
-    """
-    defaults = LearnerConfig()
-    names = [f.name for f in dataclasses.fields(LearnerConfig)]
-    changes = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or name not in names:
-            raise ValueError(f"expects NAME=VALUE, NAME one of {', '.join(names)}; got {item!r}")
-        kind = type(getattr(defaults, name))
-        try:
-            if value == "None":
-                changes[name] = None
-            elif kind is bool:
-                changes[name] = {"true": True, "false": False}[value.lower()]
-            else:
-                changes[name] = kind(value)
-        except (KeyError, ValueError):
-            raise ValueError(f"{name}: expected a {kind.__name__} (or None), got {value!r}") from None
-    return changes
+    """``["epochs=10", "train_on=recent", "lr_end=0.001"]`` -> the LearnerConfig changes, checked (the swing-up's
+    ``--set`` parser, :func:`~ctrnn_torchrl.learners.cli.config_changes`); a bad item is a ``ValueError`` naming it."""
+    config = config_changes(items, LearnerConfig())
+    return {k: getattr(config, k) for k in {item.partition("=")[0] for item in items}}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=_signed_ints, default=[0, 1, 2], help="learners, batched: e.g. 0-2 or 0,5")
+def build_parser() -> CommandParser:
+    parser = CommandParser(description=__doc__)
+    add_run_arguments(parser, out="runs/gym_pomdp", set_help=SET_HELP, checkpoints=False)
     parser.add_argument("--max-trials", type=int, default=300, help="episodes per learner (default 300)")
-    parser.add_argument("--out", type=Path, default=Path("runs/gym_pomdp"), help="output folder")
     parser.add_argument("--env-id", default="Pendulum-v1", help="a Gymnasium id (default Pendulum-v1)")
-    parser.add_argument("--hide", type=_signed_ints, default=[2],
-                        help="observation entries to hide (default 2: theta_dot)")
+    parser.add_argument("--hide", type=signed_ints, default=[2], help="observation entries to hide (default 2: theta_dot)")
     parser.add_argument("--reward-range", type=lambda s: tuple(map(float, s.split(","))), default=None,
                         metavar="LOW,HIGH", help="per-step reward range (default: known for Pendulum-v1)")
     parser.add_argument("--max-steps", type=int, default=None, help="steps per episode (default: the config's, 200)")
-    parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override LearnerConfig fields")
     parser.add_argument("--last", type=int, default=10, help="report the mean of the last N episodes (default 10)")
     parser.add_argument("--eval-starts", type=int, default=5, help="noise-free evaluation episodes (default 5)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    return parser
+
+
+def parse(argv: list[str] | None = None):
+    """``(args, config, reward_range)``; every error is an argparse error (exit 2, one line) before any folder is made."""
+    parser = build_parser()
     args = parser.parse_args(argv)
-    # every error below is an argparse error (exit 2, one line) before any learner or folder is made
+    check_run_arguments(parser, args, cpu_only=CPU_ONLY)
     if args.max_trials < 1 or args.last < 1 or args.eval_starts < 0:
         parser.error("need --max-trials >= 1, --last >= 1 and --eval-starts >= 0.")
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
-    if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
-        parser.error(f"--seeds: distinct seeds >= 0, got {args.seeds}")
-    torch.set_num_threads(args.threads)
-
+    args.seeds = run_seeds(parser, args) if (args.seed is not None or args.seeds is not None) else [0, 1, 2]
     try:
-        changes = parse_set(args.set)
-    except ValueError as err:
-        parser.error(f"--set: {err}")
-    if args.max_steps is not None:
-        changes["max_steps"] = args.max_steps
-    try:
-        config = DEFAULT_CONFIG.replace(**changes)
+        config = config_changes(args.set, DEFAULT_CONFIG)
+        if args.max_steps is not None:
+            config = config.replace(max_steps=args.max_steps)
     except (ValueError, TypeError) as err:
         parser.error(f"--set {' '.join(args.set)}: {err}")
     if config.trials_per_update != 1:
@@ -265,69 +244,123 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError) as err:
         parser.error(f"--env-id {args.env_id}: {' '.join(str(err).split())}")  # a spec's repr spans lines
     check_out(parser, args.out)
-    factory = functools.partial(
-        make_gym_pomdp_env, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,
-        reward_range=reward_range, seeds=args.seeds,
-    )
-    learners = BatchedLearners(args.seeds, config, env_factory=factory)
-    names = [f"seed{s}" for s in args.seeds]
-    args.out.mkdir(parents=True, exist_ok=True)
-    loggers = [CSVLogger(exp_name=name, log_dir=str(args.out / "logs")) for name in names]
+    return args, config, reward_range
 
-    returns = [[] for _ in names]
-    stored = [0 for _ in names]
-    env_steps = [0 for _ in names]
-    start = time.perf_counter()
-    bar = tqdm(range(args.max_trials), desc="trial")
+
+def run_spec(args, config: LearnerConfig, reward_range) -> dict:
+    """What identifies a run of this recipe (``run.json``): a folder holding another is refused."""
+    return {"env_id": args.env_id, "hidden": list(args.hide), "seeds": list(args.seeds), "max_trials": args.max_trials,
+            "reward_range": list(reward_range) if reward_range else None, "last": args.last,
+            "eval_starts": args.eval_starts, "logger": args.logger, "config": dataclasses.asdict(config)}
+
+
+def check_folder(out: Path, spec: dict) -> None:
+    """:class:`~ctrnn_torchrl.lifecycle.RunMismatch` if ``out`` holds a run of other settings (``run.json``)."""
+    path = out / "run.json"
+    if not path.exists():
+        return
+    saved = read_json(path, what="run file")
+    diff = differences(saved, spec, top=tuple(k for k in spec if k != "config"))
+    if diff:
+        raise RunMismatch(f"{out} holds a run with other settings ({'; '.join(diff)}): pick another --out.")
+
+
+def train(learners: BatchedLearners, loggers: list, max_trials: int, progress: bool, stop: list) -> dict:
+    """``max_trials`` updates of every learner, logged; ``stop`` (a signal number put there) ends it after a trial."""
+    n = learners.n
+    record = {"returns": [[] for _ in range(n)], "stored": [0] * n, "env_steps": [0] * n}
+    bar = tqdm(range(max_trials), desc="trial", disable=not progress)
     for trial in bar:
+        if stop:
+            break
         result = learners.update()
         episode, steps = gym_returns(learners.env, result["rollout"])
         for k, logger in enumerate(loggers):
-            returns[k].append(float(episode[k]))
-            env_steps[k] += int(steps[k])
-            stored[k] += bool(result["stored"][k])
+            record["returns"][k].append(float(episode[k]))
+            record["env_steps"][k] += int(steps[k])
+            record["stored"][k] += bool(result["stored"][k])
             for key, value in (("return", float(episode[k])), ("return_mapped", float(result["returns"][k])),
-                               ("stored", float(result["stored"][k])), ("trials_stored", float(stored[k]))):
+                               ("stored", float(result["stored"][k])), ("trials_stored", float(record["stored"][k]))):
                 logger.log_scalar(key, value, step=trial)
-        bar.set_postfix(ret=f"{float(episode.mean()):.0f}", best=f"{max(max(r) for r in returns):.0f}")
-    wall = time.perf_counter() - start
+        bar.set_postfix(ret=f"{float(episode.mean()):.0f}", best=f"{max(max(r) for r in record['returns']):.0f}")
+    bar.close()
+    return record
+
+
+def metrics_of(args, config, reward_range, learners, record: dict, wall: float) -> dict:
+    """The run's ``metrics.json``: per learner its returns and noise-free evaluation, the over-seeds means, the anchor."""
     evals = evaluate(learners, args.eval_starts) if args.eval_starts > 0 else None
     reference = constant_action_returns(learners, args.eval_starts) if args.eval_starts > 0 else None
-
+    returns, stored, env_steps = record["returns"], record["stored"], record["env_steps"]
     per_learner = {}
-    for k, name in enumerate(names):
-        last = returns[k][-args.last:]
-        per_learner[name] = {
-            "seed": args.seeds[k],
-            "returns": returns[k],
-            "last_mean": statistics.fmean(last),
-            "best": max(returns[k]),
-            "trials_stored": stored[k],
-            "env_steps": env_steps[k],
+    for k, seed in enumerate(args.seeds):
+        per_learner[f"seed{seed}"] = {
+            "seed": seed, "returns": returns[k], "last_mean": statistics.fmean(returns[k][-args.last:]),
+            "best": max(returns[k]), "trials_stored": stored[k], "env_steps": env_steps[k],
             "eval_returns": None if evals is None else evals[k].tolist(),
             "eval_mean": None if evals is None else float(evals[k].mean()),
         }
     last_mean, last_std = _mean_std([s["last_mean"] for s in per_learner.values()])
     eval_mean, eval_std = (None, None) if evals is None else _mean_std([s["eval_mean"] for s in per_learner.values()])
-    metrics = {
-        "env_id": args.env_id,
-        "hidden": args.hide,
-        "reward_range": list(reward_range),
-        "trials": args.max_trials,
-        "env_steps_per_learner": max(env_steps),
-        "env_steps_all_learners": sum(env_steps),
-        "wall_s": wall,
-        "last_episodes": args.last,
-        "eval_starts": args.eval_starts,
-        "config": dataclasses.asdict(config),
+    return {
+        "env_id": args.env_id, "hidden": args.hide, "reward_range": list(reward_range), "trials": args.max_trials,
+        "env_steps_per_learner": max(env_steps), "env_steps_all_learners": sum(env_steps), "wall_s": wall,
+        "last_episodes": args.last, "eval_starts": args.eval_starts, "config": dataclasses.asdict(config),
         "learners": per_learner,
         "over_seeds": {"last_mean": last_mean, "last_std": last_std, "eval_mean": eval_mean, "eval_std": eval_std},
-        "constant_action": {
-            "eval_returns": reference, "eval_mean": None if reference is None else statistics.fmean(reference),
-        },
+        "constant_action": {"eval_returns": reference,
+                            "eval_mean": None if reference is None else statistics.fmean(reference)},
         "anchor": ANCHOR,
     }
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ctrnn-gym``: the learners on a Gymnasium task; a run in ``--out`` alone, refused if another's settings are there."""
+    args, config, reward_range = parse(argv)
+    prog = build_parser().prog
+    torch.set_num_threads(args.threads)
+    spec = run_spec(args, config, reward_range)
+    lock = FolderLock(args.out, "run.lock")
+    stop: list[int] = []
+    loggers: list = []
+    try:
+        check_folder(args.out, spec)
+        lock.acquire()
+        for name in ("metrics.json", "summary.md"):  # a run started again shows no earlier end meanwhile
+            (args.out / name).unlink(missing_ok=True)
+        if (args.out / "logs").exists():  # started anew: its logs are rewritten, never appended to
+            shutil.rmtree(args.out / "logs")
+        write_json(args.out / "run.json", spec, what="run file")
+        factory = functools.partial(make_gym_pomdp_env, env_id=args.env_id, hide=args.hide, max_steps=config.max_steps,
+                                    reward_range=reward_range, seeds=args.seeds)
+        learners = BatchedLearners(args.seeds, config, env_factory=factory)
+        loggers = [make_logger(args.logger, args.out / "logs", f"seed{s}") for s in args.seeds]
+        restore = catch_stop_signals(stop.append)
+        start = time.perf_counter()
+        try:
+            record = train(learners, loggers, args.max_trials, not args.no_progress, stop)
+        finally:
+            restore()
+        if stop:
+            print(f"{prog}: stopped by signal {stop[0]} after {len(record['returns'][0])} of {args.max_trials} trials "
+                  f"(this recipe keeps no checkpoint: the same command runs it again from the start; no outputs "
+                  f"written)", file=sys.stderr)
+            return 128 + stop[0]
+        metrics = metrics_of(args, config, reward_range, learners, record, time.perf_counter() - start)
+    except (FolderInUse, RunMismatch, ValueError) as err:
+        print(f"{prog}: error: {str(err).strip().splitlines()[0]}", file=sys.stderr)
+        return 2
+    except MemoryError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted at once (no outputs written): run the same command again", file=sys.stderr)
+        return 130
+    finally:
+        for lg in loggers:
+            close_logger(lg)
+        lock.release()
+    write_json(args.out / "metrics.json", metrics, what="metrics")
     write_summary(metrics, args.out / "summary.md")
     print((args.out / "summary.md").read_text())
     return 0

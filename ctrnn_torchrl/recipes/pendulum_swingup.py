@@ -10,9 +10,9 @@ network runs once without noise from rest (the *learned balance* test) -> log.
 Many seeds (and settings, ``--sweep``) run as one batch; every learner computes
 what it would alone.
 
-    python recipes/pendulum_swingup.py --seed 0 --until-balanced --out runs/seed0
-    python recipes/pendulum_swingup.py --seeds 0-19 --max-trials 3200 --out runs/seeds
-    python recipes/pendulum_swingup.py --seeds 0-3 --sweep phi=20,50 --out runs/sweep
+    ctrnn-swingup --seed 0 --until-balanced --out runs/seed0
+    ctrnn-swingup --seeds 0-19 --max-trials 3200 --out runs/seeds
+    ctrnn-swingup --seeds 0-3 --sweep phi=20,50 --out runs/sweep
 
 A run killed at any moment resumes from its last checkpoint when started again
 with the same command and ``--out`` (only ``--max-trials`` and ``--until-*``
@@ -36,24 +36,25 @@ import torch
 
 from ..learners import CheckpointError, RunMismatch, SwingUpRun
 from ..learners.cli import (
-    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
+    CommandParser, add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
 )
 from ..learners.run import FolderInUse, RunInterrupted, check_logger
 
 PROG = "pendulum_swingup.py"
 
 
+def build_parser() -> CommandParser:
+    """The recipe's flags (the shared run flags, what to train, what to draw)."""
+    parser = CommandParser(description=__doc__)
+    add_arguments(parser, out="runs/swingup")
+    add_output_arguments(parser)
+    return parser
+
+
 def build(argv: list[str] | None = None):
     """Parses and checks the command line; every error is an argparse error (exit 2) before any folder is made."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.add_argument("--out", type=Path, default=Path("runs/swingup"), help="output folder (resumed if it holds a run)")
-    add_output_arguments(parser)
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads (default 1: the ops are tiny, more threads only contend)")
+    parser = build_parser()
     args = parser.parse_args(argv)
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
     check_output_arguments(parser, args)
     config, seeds, overrides, names, _ = parse_learners(parser, args)
     try:

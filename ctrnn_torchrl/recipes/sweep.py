@@ -1,6 +1,6 @@
 """Sweeps of seeds x settings on Ray Tune: one Tune trial (one CPU) per setting, its seeds as one batch.
 
-The same flags as ``recipes/pendulum_swingup.py`` say what to train (``--preset``,
+The same flags as ``ctrnn-swingup`` say what to train (``--preset``,
 ``--seed(s)``, ``--set``, ``--sweep NAME=V1,V2``, the budget); each setting of
 the ``--sweep`` grid is a Tune trial that trains the ``--seeds`` as one batch,
 exactly as the swing-up recipe would (the same numbers, bit for bit), reports
@@ -8,15 +8,15 @@ to Tune after every update and writes the recipe's per-learner outputs in its
 Tune trial folder, ``<out>/tune/<setting>/``. At the end ``<out>/summary.md``
 holds every learner, with a row per setting.
 
-    python recipes/sweep.py --seeds 0-7 --sweep phi=20,50,200 --out runs/phi            # a local Ray, all cores
-    python recipes/sweep.py --seeds 0-15 --sweep tau_feedback=1.0,5.0 sigma_end=0.02,0.05 \\
+    ctrnn-sweep --seeds 0-7 --sweep phi=20,50,200 --out runs/phi            # a local Ray, all cores
+    ctrnn-sweep --seeds 0-15 --sweep tau_feedback=1.0,5.0 sigma_end=0.02,0.05 \\
         --address HEAD:6379 --out /shared/runs/grid                                        # a Ray cluster
 
 A sweep stopped at any moment resumes when run again with the same command and
 ``--out`` (Tune restores the experiment, each trial resumes from its own
 checkpoint; only ``--max-trials`` and ``--until-*`` may change; one driver at
-a time per ``--out``, ``sweep.lock``). On a cluster
-(``docs/sweeps.md``) ``--out`` must be a folder every machine sees at the same path.
+a time per ``--out``, ``sweep.lock``). On a cluster ``--out`` must be a folder
+every machine sees at the same path, and every machine needs this package and Ray.
 """
 from __future__ import annotations
 
@@ -27,30 +27,31 @@ from pathlib import Path
 
 from ..learners import CheckpointError, RunMismatch
 from ..learners.cli import (
-    add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
+    CommandParser, add_arguments, add_output_arguments, check_out, check_output_arguments, parse_learners, resume_command,
 )
 from ..learners.run import FolderInUse, check_logger
 from ..learners.sweep import RaySweep, SweepError, SweepInterrupted
 
 
-def build(argv: list[str] | None = None):
-    """Parses and checks the command line; every error is an argparse error (exit 2) before any folder is made."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (resumed if it holds a sweep)")
+def build_parser() -> CommandParser:
+    """The sweep's flags: the swing-up recipe's, and Ray's."""
+    parser = CommandParser(description=__doc__)
+    add_arguments(parser, out="runs/sweep")
     parser.add_argument("--address", default=None,
                         help="join the Ray cluster at this address (HOST:6379, or auto for the one on this machine); "
                              "default: start a local Ray")
     parser.add_argument("--num-cpus", type=int, default=None,
                         help="CPUs of the local Ray (default: this machine's cores); one trial takes --threads of them")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads per trial, and the CPUs Tune reserves for it (default 1)")
     parser.add_argument("--max-failures", type=int, default=2,
                         help="restarts of a failed trial (a lost worker or node) from its checkpoint (default 2)")
     add_output_arguments(parser)
+    return parser
+
+
+def build(argv: list[str] | None = None):
+    """Parses and checks the command line; every error is an argparse error (exit 2) before any folder is made."""
+    parser = build_parser()
     args = parser.parse_args(argv)
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
     if args.num_cpus is not None and args.num_cpus < 1:
         parser.error(f"--num-cpus must be >= 1, got {args.num_cpus}")
     if args.num_cpus is not None and args.address is not None:
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
               f"with {resume_command(sys.argv[0], argv)}", file=sys.stderr)
         return 130
     except ConnectionError as err:
-        print(f"sweep.py: error: cannot join the Ray cluster at {args.address}: {err}", file=sys.stderr)
+        print(f"sweep.py: error: {err}", file=sys.stderr)
         return 1
     except (FolderInUse, CheckpointError, RunMismatch) as err:  # the latter two: the folder changed meanwhile
         print(f"sweep.py: error: {err}", file=sys.stderr)

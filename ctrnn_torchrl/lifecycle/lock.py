@@ -85,6 +85,24 @@ class FolderLock:
         os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
         self._fd = fd
 
+    def check_free(self) -> None:
+        """:class:`FolderInUse` if another process holds the lock now; creates nothing (no folder, no file)."""
+        if self._fd is not None or fcntl is None or not self.path.exists():
+            return
+        try:
+            fd = os.open(self.path, os.O_RDWR)
+        except OSError:
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        except BlockingIOError:
+            holder = _read(fd)
+            raise FolderInUse(f"{self.folder} is in use by another process ({holder or 'pid unknown'} holds "
+                              f"{self.path}): wait for it to end or stop it, or pick another --out.") from None
+        finally:
+            os.close(fd)
+
     def release(self) -> None:
         """Empties the lock file and releases the lock (a no-op if not held)."""
         fd, self._fd = self._fd, None
