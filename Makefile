@@ -31,10 +31,10 @@ $(STAMP): pyproject.toml ctrnn_torchrl/_version.py
 reproduce: $(STAMP)
 	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 6400 --until-balanced --out runs/reproduce
 
-# the test suite also runs the Ray Tune sweep (tests/test_sweep.py) and the sb3 peer (tests/test_peers.py):
-# the optional extras `ray` and `peers`
-$(VENV)/.installed-ray: $(STAMP)
-	$(PY) -m pip install -q -e ".[test,ray,peers]"
+# the test suite also runs the Ray Tune sweep (tests/test_sweep.py), the sb3 peer (tests/test_peers.py) and the
+# POMDP suite's pieces (tests/test_suite.py): the optional extras `ray`, `peers` and `suite`
+$(VENV)/.installed-ray: $(STAMP) pyproject.toml
+	$(PY) -m pip install -q -e ".[test,ray,peers,suite]"
 	touch $@
 
 # CTRNN_TORCHRL_REQUIRE_NATIVE=1: a failed build of the native kernels fails the suite (tests/conftest.py)

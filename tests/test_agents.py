@@ -27,11 +27,11 @@ TIMING = {"steps_per_s", "wall_s", "collect_s", "train_s", "eval_s", "s_per_1k_s
 PPO_SWINGUP = ["--env", "swingup", "--core", "gru", "--num-envs", "2", "--steps", "120", "--batch-size", "120",
                "--seq-len", "120", "--epochs", "1", "--hidden", "8", "--head", "16", "--frames", "960", "--evals", "1",
                "--eval-episodes", "2", "--no-progress"]
-SAC_SWINGUP = ["--env", "swingup", "--core", "gru", "--hidden", "8", "--head", "32", "--frames", "720",
-               "--init-random-frames", "240", "--utd", "0.25", "--evals", "1", "--eval-episodes", "2", "--slices", "4",
+SAC_SWINGUP = ["--env", "swingup", "--core", "gru", "--hidden", "8", "--head", "32", "--frames", "600",
+               "--init-random-frames", "240", "--utd", "0.1", "--evals", "1", "--eval-episodes", "2", "--slices", "4",
                "--slice-len", "16", "--burn-in", "4", "--no-progress"]
 PPO_PENDULUM = ["--env-id", "Pendulum-v1", "--core", "gru", "--num-envs", "2", "--steps", "64", "--batch-size", "64",
-                "--seq-len", "32", "--epochs", "1", "--hidden", "8", "--head", "16", "--frames", "768", "--evals", "2",
+                "--seq-len", "32", "--epochs", "1", "--hidden", "8", "--head", "16", "--frames", "512", "--evals", "2",
                 "--eval-episodes", "2", "--no-progress"]
 
 
@@ -92,15 +92,17 @@ def test_a_swingup_run_killed_and_resumed_ends_as_one_never_interrupted(tmp_path
 
 
 def test_a_gymnasium_run_killed_and_resumed_loses_and_repeats_no_log_row(tmp_path):
+    from ctrnn_torchrl.recipes.ppo_pomdp import main
+
     killed = cli("ctrnn-ppo", *PPO_PENDULUM, "--out", str(tmp_path), "--checkpoint-every", "0",
                  fault="kill-after-agent-save:2", check=False)
     assert killed.returncode == -signal.SIGKILL
-    cli("ctrnn-ppo", *PPO_PENDULUM, "--out", str(tmp_path))
+    assert main([*PPO_PENDULUM, "--out", str(tmp_path)]) == 0
     rows = csv_rows(tmp_path / "gru" / "seed0")
     steps = [int(r.split(",")[0]) for r in rows["loss_objective"]]
-    assert steps == [128 * k for k in range(1, 7)]  # one row a batch, none twice
-    assert [int(r.split(",")[0]) for r in rows["eval_return"]] == [384, 768]
-    assert metrics(tmp_path / "gru" / "seed0")["frames"] == 768
+    assert steps == [128 * k for k in range(1, 5)]  # one row a batch, none twice
+    assert [int(r.split(",")[0]) for r in rows["eval_return"]] == [256, 512]
+    assert metrics(tmp_path / "gru" / "seed0")["frames"] == 512
 
 
 def test_another_setting_or_logger_is_refused_in_one_line_and_changes_nothing(tmp_path, capsys):
@@ -222,7 +224,7 @@ def test_a_core_of_ones_own_is_one_file_and_one_registration_and_trains_both_age
             assert p.settings == {"toy": {"leak": 0.8}}
             for run in p.runs():
                 m = run.execute()
-                assert m["core"] == "toy" and m["core_parameters"] > 0 and m["frames"] >= 720
+                assert m["core"] == "toy" and m["core_parameters"] > 0 and m["frames"] >= 512
                 policy = load_policy(run.out / "policy.pt")  # rebuilt by the registry, by name
                 assert policy is not None
     finally:

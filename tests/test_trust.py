@@ -124,8 +124,9 @@ def test_the_files_the_package_writes_load_with_weights_only(tmp_path):
     run.open()
     run.run(max_trials=2)
     run.finish()
-    with torch.serialization.safe_globals(list(CHECKPOINT_TYPES)):
-        torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    from ctrnn_torchrl.lifecycle import load_file
+
+    load_file(tmp_path / "checkpoint.pt", allow=CHECKPOINT_TYPES)  # its records' classes (and a TensorDict's own)
     for path in [tmp_path / "policy.pt", tmp_path / "final_policy.pt", *shipped_policies().values()]:
         torch.load(path, weights_only=True)
 

@@ -21,6 +21,7 @@ import torch
 
 from .._constants import TRIAL_STEPS
 from ..analysis.evaluation import evaluate_policy, robust_balance
+from ..envs.memory import CUE_TASKS
 from ..envs.pomdp import SWINGUP, episode_steps, make_task_env
 
 __all__ = ["Agent", "AgentConfig", "Task", "collector_devices", "config_fields", "setting"]
@@ -50,6 +51,8 @@ class Task:
         full_observation: the swing-up with the speed observed; a Gymnasium task with nothing hidden.
         radians: the swing-up's observation in rad (and rad/s), centred, not the paper's ``[0, 1]``.
         last_action: the previous action appended to the observation (zero at a reset).
+        noise: the std of Gaussian noise on what is seen (0: none).
+        action: a cue task's action, ``"discrete"`` or ``"box"`` (what the agent drives).
     """
 
     name: str
@@ -57,6 +60,8 @@ class Task:
     full_observation: bool = False
     radians: bool = False
     last_action: bool = False
+    noise: float = 0.0
+    action: str = "discrete"
 
     @property
     def swingup(self) -> bool:
@@ -70,6 +75,10 @@ class Task:
         """The keywords of :func:`~ctrnn_torchrl.envs.make_task_env` (and of evaluation) beside ``hide``."""
         out = {"full_observation": self.full_observation, "radians": self.radians} if self.swingup else {}
         out["last_action"] = self.last_action
+        if self.noise:
+            out["noise"] = self.noise
+        if self.name in CUE_TASKS:
+            out.update(full_observation=self.full_observation, action=self.action)
         return out
 
     def make_env(self, num_envs: int, seed: int):
@@ -84,6 +93,16 @@ class Task:
     def robust(self, policy, *, primers=(), transforms=()) -> bool:
         """The swing-up's 20 s test (:func:`~ctrnn_torchrl.analysis.evaluation.robust_balance`)."""
         return robust_balance(policy, primers=primers, transforms=transforms, **self.env_kwargs())
+
+    def random_returns(self, episodes: int) -> list[float]:
+        """The evaluation protocol's returns of uniformly random actions: a score's zero (the suite's)."""
+        from ..analysis.evaluation import evaluate_policy
+
+        env = self.make_env(1, 0)
+        spec = env.action_spec_unbatched
+        env.close()
+        return evaluate_policy(self.name, lambda td: td.set("action", spec.rand(td.batch_size)), hide=list(self.hide),
+                               episodes=episodes, **self.env_kwargs())["returns"]
 
     def trial(self, frames: int) -> int:
         """The swing-up's trials in ``frames`` steps."""

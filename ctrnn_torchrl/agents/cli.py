@@ -23,6 +23,7 @@ import torch
 
 from ..analysis.agents import report
 from ..envs import check_hide, gym_spec
+from ..envs.memory import CUE_TASKS
 from ..envs.pomdp import DEFAULT_HIDE, SWINGUP
 from ..envs.transforms import LastAction
 from ..lifecycle import FolderInUse
@@ -73,8 +74,9 @@ def build_parser(agent_class: type[Agent], *, doc: str | None = None, prog: str 
     p = CommandParser(prog=prog, description=doc, epilog=EPILOG)
     p.add_argument("--report", type=Path, metavar="OUT", help="only rebuild OUT/summary.md and OUT/learning_curve.png")
     p.add_argument("--core", nargs="+", default=["ctrnn"], help=f"memory: {', '.join(core_names())} (mlp: none)")
-    p.add_argument("--env", choices=("gym", SWINGUP), default="gym",
-                   help="gym: a Gymnasium id (--env-id); swingup: the paper's task from the angle alone")
+    p.add_argument("--env", choices=("gym", SWINGUP, *CUE_TASKS), default="gym",
+                   help="gym: a Gymnasium id (--env-id); swingup: the paper's task from the angle alone; cue10, cue50: "
+                        "a cue seen at the first step and asked for 10 or 50 steps later")
     p.add_argument("--env-id", default="Pendulum-v1", help="Gymnasium id, or module:EnvId (default Pendulum-v1)")
     p.add_argument("--hide", type=signed_ints, default=None,
                    help="observation entries to hide, e.g. 2 or 1,3 or -1 (default: the velocities of Pendulum, "
@@ -84,6 +86,8 @@ def build_parser(agent_class: type[Agent], *, doc: str | None = None, prog: str 
     p.add_argument("--radians", action=argparse.BooleanOptionalAction, default=None,
                    help="the swing-up's observation in rad (and rad/s), centred; --no-radians: the paper's [0, 1] "
                         "(default: the task's)")
+    p.add_argument("--obs-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian noise of std SIGMA on what is seen (default 0: none)")
     p.add_argument("--last-action", action=argparse.BooleanOptionalAction, default=False,
                    help="each core reads the previous action beside the observation (zero at a reset); torchrl >= 0.15")
     add_run_arguments(p, out=f"runs/{agent_class.name}_pomdp", set_help=SET_HELP)
@@ -98,10 +102,14 @@ def build_parser(agent_class: type[Agent], *, doc: str | None = None, prog: str 
 
 
 def _task(parser, args) -> Task:
-    if args.env == SWINGUP:
+    if not (args.obs_noise >= 0 and args.obs_noise < float("inf")):
+        parser.error(f"--obs-noise must be a finite number >= 0, got {args.obs_noise}")
+    if args.env != "gym":
         if args.hide:
-            parser.error("--hide: the swing-up observes the angle alone already; --hide is for --env gym")
-        return Task(SWINGUP, (), full_observation=args.full_observation)
+            parser.error(f"--hide: {args.env} hides nothing itself; --hide is for --env gym")
+        if args.radians and args.env != SWINGUP:
+            parser.error("--radians is the swing-up's (--env swingup)")
+        return Task(args.env, (), full_observation=args.full_observation, noise=args.obs_noise)
     if args.radians:
         parser.error("--radians is the swing-up's (--env swingup)")
     if args.full_observation and args.hide:
@@ -112,7 +120,7 @@ def _task(parser, args) -> Task:
         hide = check_hide(name, hide)
     except ValueError as err:
         parser.error(f"--{'hide' if str(err).startswith('hide') else 'env-id'}: {' '.join(str(err).split())}")
-    return Task(name, tuple(hide), full_observation=args.full_observation)
+    return Task(name, tuple(hide), full_observation=args.full_observation, noise=args.obs_noise)
 
 
 def plan(agent_class: type[Agent], argv: list[str] | None = None, *, doc: str | None = None) -> Plan:
@@ -133,7 +141,8 @@ def plan(agent_class: type[Agent], argv: list[str] | None = None, *, doc: str | 
     defaults.pop("radians", None)
     if args.last_action and LastAction is None:
         parser.error("--last-action needs torchrl >= 0.15 (torchrl.envs.transforms.LastAction)")
-    task = dataclasses.replace(task, radians=radians and task.swingup, last_action=args.last_action)
+    task = dataclasses.replace(task, radians=radians and task.swingup, last_action=args.last_action,
+                               action="box" if agent_class.actions == "box" else "discrete")
     values = {}
     for f, _ in config_fields(agent_class.config_class):
         given = getattr(args, f.name)

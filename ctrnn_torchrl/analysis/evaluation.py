@@ -17,7 +17,9 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
 from ..envs import make_swingup_env
-from ..envs.pomdp import SWINGUP, episode_steps, make_task_env
+from ..envs.transforms import ObservationNoise
+from ..envs.memory import CUE_TASKS
+from ..envs.pomdp import SWINGUP, episode_steps, library_task, make_task_env
 from .metrics import ROBUST_LAST, ROBUST_STEPS, is_balanced, trial_mask
 
 __all__ = ["EVAL_EPISODES", "EVAL_SEED", "evaluate_episodes", "evaluate_policy", "robust_balance", "summarize_returns"]
@@ -74,7 +76,7 @@ def summarize_returns(frames: int, returns: list[float]) -> dict:
 
 def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transforms=(),
                     episodes: int = EVAL_EPISODES, full_observation: bool = False, radians: bool = False,
-                    last_action: bool = False) -> dict:
+                    last_action: bool = False, noise: float = 0.0, action: str = "discrete") -> dict:
     """The protocol on ``task``: ``episodes`` noise-free episodes of ``policy``, episode ``j`` from ``reset(seed=EVAL_SEED + j)``.
 
     The env is :func:`~ctrnn_torchrl.envs.pomdp.make_task_env` (``hide`` removed),
@@ -98,7 +100,7 @@ def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transfo
 
 
 def robust_balance(policy: Callable, *, primers=(), transforms=(), full_observation: bool = False,
-                   radians: bool = False, last_action: bool = False) -> bool:
+                   radians: bool = False, last_action: bool = False, noise: float = 0.0) -> bool:
     """The swing-up's 20 s test of ``policy``: noise-free from rest, the last 15 s within 10 degrees of upright.
 
     ``docs/readings.md`` ("Success"); the env as :func:`evaluate_policy` builds the swing-up, with
@@ -106,6 +108,8 @@ def robust_balance(policy: Callable, *, primers=(), transforms=(), full_observat
     """
     env = make_swingup_env(1, max_steps=ROBUST_STEPS, full_observation=full_observation, radians=radians,
                            last_action=last_action)
+    if noise:
+        env.append_transform(ObservationNoise(noise, seed=EVAL_SEED))
     for t in list(transforms) + list(primers):
         env.append_transform(t)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):

@@ -8,7 +8,8 @@ from typing import Sequence
 import torch
 from torchrl.data import Bounded, Categorical, OneHot
 from torchrl.envs import (
-    ClipTransform, GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter, TransformedEnv,
+    ClipTransform, DTypeCastTransform, GymWrapper, InitTracker, ObservationNorm, RewardScaling, StepCounter,
+    TransformedEnv,
 )
 
 from .transforms import HideObservation
@@ -22,6 +23,10 @@ REWARD_RANGES = {
     "Pendulum-v1": (-(math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2), 0.0),
     "CartPole-v1": (0.0, 1.0),
 }
+
+
+#: Episode limits of tasks registered without one (a cap for evaluation and the step counter).
+EPISODE_LIMITS = {"Blackjack-v1": 20}
 
 
 def gym_spec(env_id: str):
@@ -81,6 +86,8 @@ def check_hide(env_id: str, hide: Sequence[int]) -> list[int]:
         space = task.observation_space
     finally:
         task.close()
+    if not isinstance(space, gymnasium.spaces.Box):  # seen flattened, as make_gym_env shows it
+        space = gymnasium.spaces.flatten_space(space)
     if not isinstance(space, gymnasium.spaces.Box) or len(space.shape) != 1:
         raise ValueError(f"{env_id}: hiding entries needs a one-dimensional box observation, got {space}.")
     size = int(space.shape[0])
@@ -176,7 +183,7 @@ def make_gym_env(
     spec = gym_spec(env_id)
     if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}.")
-    limit = spec.max_episode_steps
+    limit = spec.max_episode_steps or EPISODE_LIMITS.get(spec.id)
     if max_steps is None:
         max_steps = limit
     elif not isinstance(max_steps, int) or max_steps < 1:
@@ -200,19 +207,33 @@ def make_gym_env(
         r_low, r_high = map(float, reward_range)
         if not (math.isfinite(r_low) and math.isfinite(r_high) and r_high > r_low):
             raise ValueError(f"reward_range must be (low, high) with finite high > low, got {reward_range}.")
+    probe = gymnasium.make(spec)
+    space = probe.observation_space
+    probe.close()
+    flatten = not isinstance(space, gymnasium.spaces.Box)  # Discrete one-hot, Tuple/Dict flattened: a Box
     tasks = gymnasium.make_vec(
         spec.id, num_envs=num_envs, vectorization_mode="sync",
         vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.DISABLED},
+        wrappers=[gymnasium.wrappers.FlattenObservation] if flatten else None,
     )
     env = TransformedEnv(GymWrapper(tasks))
     obs = env.observation_spec_unbatched.get("observation", None)
+    if obs is not None and not obs.dtype.is_floating_point:  # one-hot entries: floats for the networks
+        env.append_transform(DTypeCastTransform(obs.dtype, torch.float32, in_keys=["observation"]))
+        obs = env.observation_spec_unbatched.get("observation", None)
     if obs is None or obs.ndim != 1:
         raise ValueError(f"{env_id}: needs a one-dimensional box observation, got {obs}.")
     action = env.action_spec_unbatched
     if not isinstance(action, (Bounded, Categorical, OneHot)):
         raise ValueError(f"{env_id}: needs a box or discrete action space, got the action spec {action}.")
     if isinstance(action, Bounded) and action.dtype.is_floating_point:
-        env.append_transform(ClipTransform(in_keys_inv=["action"], low=action.space.low, high=action.space.high))
+        low, high = action.space.low, action.space.high
+        if not (bool((low == low.flatten()[0]).all()) and bool((high == high.flatten()[0]).all())):
+            raise ValueError(f"{env_id}: an action box with bounds that differ between entries is not clipped here, "
+                             f"got low={low.tolist()}, high={high.tolist()}.")
+        # TorchRL's ClipTransform takes one bound each: the box's (LunarLanderContinuous: [-1, 1]^2)
+        env.append_transform(ClipTransform(in_keys_inv=["action"], low=float(low.flatten()[0]),
+                                           high=float(high.flatten()[0])))
     if hide:
         env.append_transform(HideObservation(list(hide)))
     if unit_range:

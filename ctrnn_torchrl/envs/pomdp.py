@@ -14,42 +14,62 @@ from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import RewardSum, Transform, TransformedEnv
+from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, Transform, TransformedEnv
 
 from .._constants import TRIAL_STEPS
-from .gym import gym_spec, make_gym_env
+from .gym import EPISODE_LIMITS, gym_spec, make_gym_env
+from .memory import CUE_TASKS, CueMemoryEnv
 from .pendulum import make_swingup_env
-from .transforms import last_action_transforms
+from .transforms import ObservationNoise, last_action_transforms
 
-__all__ = ["DEFAULT_HIDE", "SWINGUP", "DiscountedReturnScaling", "episode_steps", "gSDEResample", "make_task_env"]
+__all__ = ["DEFAULT_HIDE", "SWINGUP", "DiscountedReturnScaling", "episode_steps", "gSDEResample", "library_task",
+           "make_task_env"]
 
-#: The entries hidden when a recipe is given no --hide: the velocities (rl-zoo's MaskVelocityWrapper).
-DEFAULT_HIDE = {"Pendulum-v1": [2], "CartPole-v1": [1, 3], "MountainCarContinuous-v0": [1]}
+#: The entries hidden when a recipe is given no --hide: the velocities (rl-zoo's MaskVelocityWrapper; Acrobot's
+#: two angular velocities; LunarLander's x, y and angular velocities).
+DEFAULT_HIDE = {"Pendulum-v1": [2], "CartPole-v1": [1, 3], "MountainCarContinuous-v0": [1], "Acrobot-v1": [4, 5],
+                "LunarLanderContinuous-v3": [2, 3, 5]}
 
 #: The task name of the paper's swing-up from the angle alone (120-step trials from rest).
 SWINGUP = "swingup"
 
 
 def episode_steps(task: str) -> int:
-    """The task's episode length: its time limit (the swing-up: 120 steps)."""
+    """The task's episode length: its time limit (the swing-up: 120 steps; a cue task: its delay + 1)."""
     if task == SWINGUP:
         return TRIAL_STEPS
-    return gym_spec(task).max_episode_steps or 1000
+    if task in CUE_TASKS:
+        return CUE_TASKS[task] + 1
+    spec = gym_spec(task)
+    return spec.max_episode_steps or EPISODE_LIMITS.get(spec.id, 1000)
+
+
+def library_task(task: str) -> bool:
+    """Whether ``task`` is one of the library's own envs (the swing-up, a cue task), not a Gymnasium id."""
+    return task == SWINGUP or task in CUE_TASKS
 
 
 def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: int | None = None,
-                  full_observation: bool = False, radians: bool = False, last_action: bool = False) -> TransformedEnv:
+                  full_observation: bool = False, radians: bool = False, last_action: bool = False,
+                  noise: float = 0.0, noise_seed: int | None = None, action: str = "discrete") -> TransformedEnv:
     """``num_envs`` copies of ``task`` as one env of batch ``(num_envs,)``, env ``k`` seeded ``seed + k``.
 
     ``task`` is :data:`SWINGUP` (:func:`~ctrnn_torchrl.envs.make_swingup_env`:
     the angle alone in ``[0, 1]``, reward in ``[0, 1]``, the truth under
     ``("truth", ...)``; with ``full_observation`` the speed too, the fully
-    observed reference; with ``radians`` in rad and rad/s, centred) or a
-    Gymnasium id (:func:`~ctrnn_torchrl.envs.make_gym_env` with the entries
-    ``hide`` removed, on the task's own scales). With ``last_action`` the
-    previous action is appended to the observation (zero at a reset;
-    :func:`~ctrnn_torchrl.envs.transforms.last_action_transforms`). Both end with
-    ``RewardSum`` (``"episode_reward"``, the task's own reward).
+    observed reference; with ``radians`` in rad and rad/s, centred), a cue task
+    of :data:`~ctrnn_torchrl.envs.memory.CUE_TASKS` (``"cue10"``, ``"cue50"``:
+    :class:`~ctrnn_torchrl.envs.memory.CueMemoryEnv`, its ``action`` discrete or
+    box; ``full_observation``: the cue seen throughout) or a Gymnasium id
+    (:func:`~ctrnn_torchrl.envs.make_gym_env` with the entries ``hide`` removed,
+    on the task's own scales; an observation that is not a box one-hot encoded
+    and flattened). With ``last_action`` the previous action is appended to the
+    observation (zero at a reset;
+    :func:`~ctrnn_torchrl.envs.transforms.last_action_transforms`); with
+    ``noise`` > 0 what is seen carries Gaussian noise of that std
+    (:class:`~ctrnn_torchrl.envs.transforms.ObservationNoise`, seeded by
+    ``noise_seed``, else ``seed``). All end with ``RewardSum``
+    (``"episode_reward"``, the task's own reward).
 
     Examples:
         >>> env = make_task_env("Pendulum-v1", 2, hide=[2], seed=0)
@@ -57,6 +77,10 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
         (torch.Size([2, 2]), True)
         >>> make_task_env("swingup", 3, seed=0).observation_spec["observation"].shape
         torch.Size([3, 1])
+        >>> make_task_env("FrozenLake-v1", 2, seed=0).observation_spec["observation"].shape  # Discrete(16), one-hot
+        torch.Size([2, 16])
+        >>> make_task_env("cue10", 4, seed=0).rollout(20)["next", "done"].shape  # 11-step episodes
+        torch.Size([4, 11, 1])
     """
     if task == SWINGUP:
         if hide:
@@ -64,12 +88,21 @@ def make_task_env(task: str, num_envs: int, *, hide: Sequence[int] = (), seed: i
         env = make_swingup_env(num_envs, full_observation=full_observation, radians=radians, last_action=last_action)
         if seed is not None:
             env.set_seed(seed)
+    elif task in CUE_TASKS:
+        if hide or radians:
+            raise ValueError(f"hide and radians are not {task}'s: it observes its cue, then zeros.")
+        env = TransformedEnv(CueMemoryEnv(CUE_TASKS[task], batch_size=num_envs, action=action,
+                                          full_observation=full_observation, seed=seed),
+                             Compose(StepCounter(CUE_TASKS[task] + 1), InitTracker()))
     else:
         if full_observation or radians:
             raise ValueError("full_observation and radians are the swing-up's; a Gymnasium task shows what hide leaves.")
         env = make_gym_env(task, num_envs, hide=list(hide), seeds=seed)
-        for t in last_action_transforms() if last_action else []:
+    if last_action and task != SWINGUP:
+        for t in last_action_transforms():
             env.append_transform(t)
+    if noise:
+        env.append_transform(ObservationNoise(noise, seed=noise_seed if noise_seed is not None else (seed or 0)))
     if "episode_reward" not in env.observation_spec.keys():
         env.append_transform(RewardSum())
     return env

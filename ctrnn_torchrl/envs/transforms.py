@@ -15,7 +15,7 @@ try:  # torchrl >= 0.15
 except ImportError:  # pragma: no cover - torchrl 0.14
     LastAction = None
 
-__all__ = ["AngleOnlyObservation", "HideObservation", "last_action_transforms"]
+__all__ = ["AngleOnlyObservation", "HideObservation", "ObservationNoise", "last_action_transforms"]
 
 TRUTH = "truth"
 
@@ -270,3 +270,56 @@ def last_action_transforms() -> list[Transform]:
         raise ImportError(f"the last action as an input needs torchrl >= 0.15 (torchrl.envs.transforms.LastAction); "
                           f"torchrl {torchrl.__version__} is installed")
     return [LastAction(), CatTensors(["observation", "last_action"], "observation", del_keys=False, sort=False)]
+
+
+class ObservationNoise(ObservationTransform):
+    """Gaussian noise of std ``sigma`` on what the agent sees: ``observation + sigma * N(0, 1)``, at every step and reset.
+
+    The noise has its own generator (seeded by ``seed``; its state is in the
+    transform's ``state_dict``, so a checkpointed env resumes the same noise), so
+    that it is the same in every run of a seed, and an evaluation env seeded
+    alike sees the same noise whatever else drew random numbers.
+
+    Args:
+        sigma: the noise's std, in the observation's units (>= 0).
+
+    Keyword Args:
+        seed: seeds the noise's generator (default 0).
+        in_keys: the entries noised. Defaults to ``["observation"]``.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), ObservationNoise(0.1, seed=3))
+        >>> clean = TransformedEnv(GymEnv("Pendulum-v1"))
+        >>> a, b = env.reset(seed=0)["observation"], clean.reset(seed=0)["observation"]
+        >>> 0 < float((a - b).abs().max()) < 1
+        True
+    """
+
+    def __init__(self, sigma: float, *, seed: int = 0, in_keys: Sequence[NestedKey] = ("observation",)) -> None:
+        if not (isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and math.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"sigma must be a finite number >= 0, got {sigma!r}.")
+        super().__init__(in_keys=list(in_keys), out_keys=list(in_keys))
+        self.sigma = float(sigma)
+        self.generator = torch.Generator()
+        self.generator.manual_seed(int(seed))
+
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        noise = torch.randn(obs.shape, generator=self.generator, dtype=torch.float32)
+        return obs + (self.sigma * noise).to(obs.dtype)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        for key in self.in_keys:  # noised, a bounded observation is bounded no more
+            spec = observation_spec[key]
+            observation_spec[key] = Unbounded(shape=spec.shape, dtype=spec.dtype, device=spec.device)
+        return observation_spec
+
+    def get_extra_state(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        if state:
+            self.generator.set_state(state["generator"])

@@ -25,6 +25,15 @@ from .._io import WriteError, write_text_atomically
 __all__ = ["UnsafeFile", "WriteError", "finite_json", "load_file", "non_finite", "read_json", "write_json"]
 
 
+def _tensordict_globals() -> list:
+    """What tensordict >= 0.15 allowlists for ``weights_only`` itself (the rebuilding of a pickled TensorDict, which
+    imports nothing and runs no code of the file), for the tensordict 0.14 this package also supports."""
+    from tensordict import LazyStackedTensorDict, TensorDict, _reductions
+
+    names = ("_make_td", "_rebuild_tensordict_files_consolidated")
+    return [TensorDict, LazyStackedTensorDict, *(getattr(_reductions, n) for n in names if hasattr(_reductions, n))]
+
+
 class UnsafeFile(ValueError):
     """A file whose loading would run code (or need a type this package does not allow): refused, nothing of it run."""
 
@@ -57,7 +66,7 @@ def load_file(path: str | os.PathLike, *, what: str = "file", allow: Iterable[ty
     path = Path(path)
     tail = f"; {advice}" if advice else ""
     try:
-        with torch.serialization.safe_globals(list(allow)):
+        with torch.serialization.safe_globals([*allow, *_tensordict_globals()]):
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - whatever the file holds, the answer is one line
         text = str(err)

@@ -11,7 +11,7 @@ settings from ``--set`` (checked against the ones it registers) and never test
 a core by name.
 
 Examples:
-    >>> sorted(core_names())
+    >>> sorted(set(core_names()) - {"cfc"})  # and "cfc" where ncps is installed (the extra "suite")
     ['ctrnn', 'gru', 'lstm', 'mlp']
     >>> get_core("gru").recurrent, get_core("mlp").recurrent
     (True, False)
@@ -31,7 +31,8 @@ from torchrl.modules import GRUModule, LSTMModule
 from .ctrnn import CTRNNModule
 
 __all__ = ["CORES", "CTRNN_DEFAULTS", "Core", "KINDS", "SET_HELP", "core_names", "core_parameters", "get_core",
-           "init_ctrnn", "make_core", "parse_core_settings", "parse_ctrnn_settings", "register_core", "tau_spread"]
+           "init_ctrnn", "make_core", "parse_core_settings", "parse_ctrnn_settings", "register_core", "tau_spread",
+           "units_for_budget"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -252,6 +253,30 @@ def core_parameters(cores: Sequence[torch.nn.Module]) -> int:
     return sum(p.numel() for p in seen.values())
 
 
+def units_for_budget(kind: str, input_size: int, budget: int, *, settings: Mapping[str, Any] | None = None,
+                     most: int = 1024) -> int:
+    """The units at which core ``kind`` (one core, its ``settings``) has the parameters nearest ``budget``.
+
+    For comparing cores at one parameter budget, e.g. a GRU's of 64 units.
+
+    Examples:
+        >>> gru = core_parameters([make_core("gru", 2, 64, prefix="a")])
+        >>> units_for_budget("gru", 2, gru), units_for_budget("ctrnn", 2, gru)
+        (64, 80)
+    """
+    def size(units: int) -> int:
+        return core_parameters([make_core(kind, input_size, units, prefix="budget", settings=settings)])
+
+    lo, hi = 1, most
+    while lo < hi:  # the smallest units at or above the budget (parameters grow with the units)
+        mid = (lo + hi) // 2
+        if size(mid) < budget:
+            lo = mid + 1
+        else:
+            hi = mid
+    return min((u for u in (lo - 1, lo) if u >= 1), key=lambda u: abs(size(u) - budget))
+
+
 def tau_spread(hidden: int, low: float, high: float) -> list[float]:
     """One τ per unit, log-evenly from ``low`` to ``high`` control steps (to 3 decimals).
 
@@ -302,6 +327,10 @@ register_core("ctrnn", _ctrnn, settings=CTRNN_DEFAULTS, check=_check_ctrnn, labe
 register_core("gru", _gru, label="GRU")
 register_core("lstm", _lstm, label="LSTM")
 register_core("mlp", _mlp, recurrent=False, label="MLP")
+
+from . import cfc as _cfc  # noqa: E402 - "cfc" where the optional ncps is installed
+
+_cfc.register()
 
 #: The recurrent cores registered with the package (:func:`core_names` lists the registry as it is now).
 CORES = ("ctrnn", "gru", "lstm")

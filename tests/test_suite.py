@@ -1,0 +1,129 @@
+"""The POMDP suite's pieces: its tasks and transforms (through check_env_specs), the cue task's reward, the one-hot and
+flattened observations, the CfC core, and the aggregation on a hand-made score table."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from ctrnn_torchrl.envs import make_task_env
+from ctrnn_torchrl.envs.memory import CueMemoryEnv
+from ctrnn_torchrl.envs.transforms import ObservationNoise
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("task, kwargs, size", [
+    ("cue10", {}, 1), ("cue50", {"action": "box"}, 1), ("cue10", {"full_observation": True}, 1),
+    ("Acrobot-v1", {"hide": [4, 5]}, 4), ("LunarLanderContinuous-v3", {"hide": [2, 3, 5]}, 5),
+    ("Pendulum-v1", {"hide": [2], "noise": 0.1}, 2), ("CartPole-v1", {"hide": [1, 3], "noise": 0.1}, 2),
+    ("FrozenLake-v1", {}, 16), ("Blackjack-v1", {}, 45), ("swingup", {"noise": 0.05}, 1),
+])
+def test_every_task_passes_torchrls_spec_check(task, kwargs, size):
+    if task.startswith("LunarLander"):
+        pytest.importorskip("Box2D")
+    env = make_task_env(task, 2, seed=0, **kwargs)
+    check_env_specs(env)
+    assert env.observation_spec["observation"].shape == (2, size)
+    assert env.observation_spec["observation"].dtype == torch.float32
+
+
+def test_the_cue_task_pays_for_the_cue_said_at_the_end_only():
+    env = CueMemoryEnv(3, batch_size=2, seed=5)
+    td = env.reset()
+    cue = td["observation"].squeeze(-1).clone()
+    rewards = []
+    for t in range(4):
+        right = (cue > 0).long()
+        action = torch.stack([right[0], 1 - right[1]]) if t == 3 else torch.zeros(2, dtype=torch.long)
+        step = env.step(td.set("action", action))["next"]
+        assert (step["observation"] == 0).all()  # the cue only at the first step
+        rewards.append(step["reward"].squeeze(-1))
+        td = step
+    assert torch.equal(torch.stack(rewards), torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, -1.0]]))
+    assert td["done"].all()
+    seen = CueMemoryEnv(3, batch_size=2, seed=5, full_observation=True).rollout(4)["observation"].squeeze(-1)
+    assert torch.equal(seen, cue.unsqueeze(-1).expand(2, 4))  # fully observed: the cue throughout
+    box = CueMemoryEnv(3, batch_size=1, action="box", seed=5)
+    td = box.reset()
+    c = td["observation"].item()
+    for t in range(4):
+        td = box.step(td.set("action", torch.full((1, 1), 0.5 * c)))["next"]
+    assert td["reward"].item() == pytest.approx(0.5)  # cue * action
+
+
+def test_observations_that_are_not_boxes_are_one_hot_and_flattened():
+    import gymnasium
+
+    lake = make_task_env("FrozenLake-v1", 1, seed=3)
+    obs = lake.reset()["observation"][0]
+    start = gymnasium.make("FrozenLake-v1").reset(seed=3)[0]
+    assert obs.sum() == 1 and int(obs.argmax()) == start  # the state, one-hot
+    jack = make_task_env("Blackjack-v1", 1)
+    flat = jack.reset(seed=[3])["observation"][0]
+    hand = gymnasium.make("Blackjack-v1").reset(seed=3)[0]
+    expected = torch.cat([torch.nn.functional.one_hot(torch.tensor(v), n).float() for v, n in zip(hand, (32, 11, 2))])
+    assert torch.equal(flat, expected)  # each entry one-hot, concatenated (gymnasium's FlattenObservation)
+
+
+def test_observation_noise_is_seeded_and_resumes_from_its_state():
+    a, b = ObservationNoise(0.3, seed=1), ObservationNoise(0.3, seed=1)
+    x = torch.zeros(4, 2)
+    assert torch.equal(a._apply_transform(x), b._apply_transform(x))
+    state = a.state_dict()
+    first = a._apply_transform(x)
+    b.load_state_dict(state)
+    assert torch.equal(b._apply_transform(x), first)  # the same noise on from a saved state
+    assert 0.1 < float(first.std()) < 0.6
+    with pytest.raises(ValueError):
+        ObservationNoise(-1.0)
+
+
+def test_the_evaluation_of_a_noisy_task_sees_the_same_noise_each_time():
+    from ctrnn_torchrl.analysis.evaluation import evaluate_policy
+
+    def zero(td):
+        return td.set("action", torch.zeros(td.batch_size + (1,)))
+
+    a = evaluate_policy("Pendulum-v1", zero, hide=[2], noise=0.2, episodes=2)
+    b = evaluate_policy("Pendulum-v1", zero, hide=[2], noise=0.2, episodes=2)
+    assert a == b
+
+
+def test_the_cfc_core_steps_as_it_runs_a_sequence():
+    pytest.importorskip("ncps")
+    from tensordict import TensorDict
+    from torchrl.modules import set_recurrent_mode
+
+    from ctrnn_torchrl.modules.cores import make_core
+
+    core = make_core("cfc", 2, 6, prefix="actor", settings={"backbone_units": 8})
+    x = torch.rand(3, 5, 2)
+    init = torch.zeros(3, 5, 1, dtype=torch.bool)
+    init[:, 0] = init[1, 3] = True  # a reset inside the second sequence
+    seq = TensorDict({"observation": x, "actor_state": torch.zeros(3, 5, 6), "is_init": init}, [3, 5])
+    with torch.no_grad(), set_recurrent_mode(True):
+        whole = core(seq.clone())["actor_embed"]
+    h = torch.zeros(3, 6)
+    for t in range(5):
+        step = TensorDict({"observation": x[:, t], "actor_state": h, "is_init": init[:, t]}, [3])
+        with torch.no_grad():
+            h = core(step)["actor_embed"]
+        torch.testing.assert_close(h, whole[:, t])
+
+
+def test_the_aggregate_of_a_hand_made_table():
+    pytest.importorskip("rliable")
+    from ctrnn_torchrl.analysis.aggregate import aggregate, iqm, normalise
+
+    table = np.arange(8.0).reshape(4, 2)  # 4 seeds x 2 tasks: 0..7
+    assert iqm(table) == pytest.approx(3.5)  # the middle half: 2, 3, 4, 5
+    out = aggregate({"a": table, "flat": np.full((4, 2), 0.25)}, reps=300, seed=1)
+    assert out["a"]["iqm"] == pytest.approx(3.5) and out["a"]["mean"] == pytest.approx(3.5)
+    assert out["a"]["low"] < 3.5 < out["a"]["high"] and 1.5 <= out["a"]["low"] and out["a"]["high"] <= 5.5
+    assert (out["flat"]["low"], out["flat"]["high"]) == (0.25, 0.25)  # no spread, no interval
+    assert aggregate({"a": table}, reps=300, seed=1) == {"a": out["a"]}  # the same seed, the same interval
+    assert normalise([5.0], random=0.0, reference=10.0).tolist() == [0.5]
+    with pytest.raises(ValueError):
+        normalise([1.0], random=2.0, reference=1.0)
