@@ -30,7 +30,7 @@ BATCH, STEPS = 64, 120
 
 def _modules():
     gru = GRUModule(1, HIDDEN, in_key="observation", out_key="gru_output")
-    ctrnn = CTRNNModule(1, HIDDEN, 3, 3, feedback=(1, 2))
+    ctrnn = CTRNNModule(1, HIDDEN, context_size=3, output_size=3, feedback=(1, 2))
     return {"ctrnn": (ctrnn, "ctrnn_output"), "gru": (gru, "gru_output")}
 
 
@@ -144,7 +144,7 @@ def main() -> None:
                    5, args.rounds)
     floor = _best({"ctrnn": _floor(modules["ctrnn"][0].cell, trial_td), "gru": _train(*modules["gru"], trial_td)},
                   5, args.rounds)
-    print(f"CTRNNModule(1, {HIDDEN}, 3, 3) vs GRUModule(1, {HIDDEN}); torch {torch.__version__}, "
+    print(f"CTRNNModule(1, {HIDDEN}, context_size=3, output_size=3) vs GRUModule(1, {HIDDEN}); torch {torch.__version__}, "
           f"{args.threads} thread(s), best of {args.rounds} interleaved rounds")
     print(f"{'':44} {'CTRNN':>10} {'GRU':>10} {'ratio':>7} {'target':>7}")
     for label, best, unit, scale, target in (

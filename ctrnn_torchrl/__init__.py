@@ -3,7 +3,15 @@
 The names below are :mod:`ctrnn_torchrl.modules`' (``from ctrnn_torchrl import CTRNNModule``),
 loaded when first used: ``import ctrnn_torchrl`` alone does not import torch.
 """
+from typing import TYPE_CHECKING
+
 from ._version import __version__
+
+if TYPE_CHECKING:  # what a type checker sees; at run time the same names come from __getattr__, when first used
+    from .modules import (
+        ActorCriticHead, CTRNNCell, CTRNNModule, OUTanhNormalSample, QHead, TrialOUNoise, load_policy, make_core,
+        register_core, save_agent_policy, save_policy, tanh_actor,
+    )
 
 #: What ``from ctrnn_torchrl import *`` gives: :mod:`ctrnn_torchrl.modules`' public names.
 _MODULES_ALL = (

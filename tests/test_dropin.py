@@ -29,7 +29,7 @@ def make_pipeline():
     torch.manual_seed(0)
     env = SerialEnv(WORKERS, make_swingup_env)
     # Where TorchRL's docs write GRUModule(input_size, hidden_size, in_key=..., out_key="embed"):
-    trunk = CTRNNModule(1, 16, 3, 8, out_key="embed")
+    trunk = CTRNNModule(1, 16, context_size=3, output_size=8, out_key="embed")
     env = TransformedEnv(env, trunk.make_tensordict_primer())
     spec = env.action_spec_unbatched
     actor_head = ProbabilisticActor(

@@ -25,7 +25,7 @@ def _seed():
 
 def paper_module(**kwargs) -> CTRNNModule:
     """The paper's net: 1 external input + V, U fed back, 10 hidden, 3 context, 3 outputs."""
-    return CTRNNModule(1, 10, 3, 3, feedback=(1, 2), **kwargs)
+    return CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2), **kwargs)
 
 
 def trials(batch, steps, *, resets=(), state=None, dtype=torch.float32) -> TensorDict:
@@ -220,21 +220,21 @@ def test_module_keys_and_shapes():
 
 def test_module_custom_keys():
     module = CTRNNModule(
-        1, 10, 3, 3, in_key=("agent", "obs"), out_key=("agent", "out"), context_key=None, recurrent_state="h"
+        1, 10, context_size=3, output_size=3, in_key=("agent", "obs"), out_key=("agent", "out"), context_key=None, recurrent_state="h"
     )
     assert module.in_keys == [("agent", "obs"), "h", "is_init"]
     assert module.out_keys == [("agent", "out"), ("next", "h")]
     td = TensorDict({("agent", "obs"): torch.rand(2, 1), "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
     td = module(td)
     assert td["agent", "out"].shape == (2, 3) and "ctrnn_context" not in td.keys()
-    module = CTRNNModule(1, 10, 3, 3, in_keys=["obs", "h"], out_keys=["o", "c", ("next", "h")])
+    module = CTRNNModule(1, 10, context_size=3, output_size=3, in_keys=["obs", "h"], out_keys=["o", "c", ("next", "h")])
     assert module.in_keys == ["obs", "h", "is_init"] and module.out_keys == ["o", "c", ("next", "h")]
     assert module.make_tensordict_primer().primers["h"].shape == (6,)
 
 
 def test_module_outputs_are_eq_11_of_the_cell_by_hand():
     # (log tau is built in float32 before .double(): tau is 2 and 4 to ~1e-8)
-    module = CTRNNModule(1, 1, 1, 1, tau=[2.0, 4.0], psi=3.0, feedback=(0,)).double()
+    module = CTRNNModule(1, 1, context_size=1, output_size=1, tau=[2.0, 4.0], psi=3.0, feedback=(0,)).double()
     _set_tiny_weights(module.cell)
     inputs = [0.2, 0.7]
     expected = _tiny_by_hand(inputs)
@@ -370,7 +370,7 @@ def test_module_stacked_ensemble_parameters():
 
 
 def test_module_gradcheck_float64_sequence_mode():
-    module = CTRNNModule(1, 4, 2, 3, feedback=(1, 2), learn_tau=True).double()
+    module = CTRNNModule(1, 4, context_size=2, output_size=3, feedback=(1, 2), learn_tau=True).double()
     td = trials((2,), 5, resets=[(0, 2)], dtype=torch.float64)
     params = TensorDict.from_module(module).apply(lambda p: p.detach().clone().requires_grad_())
     keys = list(params.keys(True, True))
@@ -416,7 +416,7 @@ def test_module_input_errors_name_the_key_and_shape():
 )
 def test_module_invalid_keys(kwargs, error, match):
     with pytest.raises(error, match=match):
-        CTRNNModule(1, 10, 3, 3, **kwargs)
+        CTRNNModule(1, 10, context_size=3, output_size=3, **kwargs)
 
 
 def test_module_wraps_a_cell():
@@ -430,7 +430,7 @@ def test_module_wraps_a_cell():
     with pytest.raises(TypeError, match="CTRNNCell"):
         CTRNNModule(cell=torch.nn.GRUCell(1, 10))
     with pytest.raises(ValueError, match="input_size"):
-        CTRNNModule(0, 10, 3, 3)
+        CTRNNModule(0, 10, context_size=3, output_size=3)
 
 
 def test_module_primer():
@@ -439,7 +439,7 @@ def test_module_primer():
     assert isinstance(primer, TensorDictPrimer)
     assert primer.primers[STATE].shape == (6,) and primer.primers[STATE].dtype == torch.float32
     assert primer.default_value[STATE] == 0.0
-    bad = CTRNNModule(1, 10, 3, 3, in_keys=["observation", "h"], out_keys=["o", ("next", "g")])
+    bad = CTRNNModule(1, 10, context_size=3, output_size=3, in_keys=["observation", "h"], out_keys=["o", ("next", "g")])
     with pytest.raises(RuntimeError, match="compatible names"):
         bad.make_tensordict_primer()
 
@@ -449,7 +449,7 @@ def test_collector_carries_the_state_across_steps_and_resets_it_per_trial():
 
     from ctrnn_torchrl.envs import make_swingup_env
 
-    ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+    ctrnn = CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2))
     to_torque = TensorDictModule(lambda o: 4 * o[..., 2:3] - 2, in_keys=["ctrnn_output"], out_keys=["action"])
     policy = TensorDictSequential(ctrnn, to_torque)
     env = make_swingup_env().append_transform(ctrnn.make_tensordict_primer())
@@ -519,7 +519,7 @@ def test_ctrnn_module_refuses_a_nan_observation_naming_the_key_and_index():
 
     from ctrnn_torchrl.modules import CTRNNModule
 
-    module = CTRNNModule(1, 4, 2, 3, feedback=(1, 2))
+    module = CTRNNModule(1, 4, context_size=2, output_size=3, feedback=(1, 2))
     obs = torch.rand(3, 1)
     obs[2, 0] = float("nan")
     td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
@@ -531,8 +531,8 @@ def test_ctrnn_module_refuses_a_nan_observation_naming_the_key_and_index():
 def test_ctrnn_module_fused_matches_the_autograd_scan():
     """CTRNNModule(fused=True): the same outputs and gradients in recurrent mode, resets included."""
     torch.manual_seed(0)
-    plain = CTRNNModule(2, 8, 2, 6, feedback=(0, 3), tau=[2.0, 3, 4, 5, 6, 7, 8, 9], learn_tau=True)
-    fused = CTRNNModule(2, 8, 2, 6, feedback=(0, 3), tau=[2.0, 3, 4, 5, 6, 7, 8, 9], learn_tau=True, fused=True)
+    plain = CTRNNModule(2, 8, context_size=2, output_size=6, feedback=(0, 3), tau=[2.0, 3, 4, 5, 6, 7, 8, 9], learn_tau=True)
+    fused = CTRNNModule(2, 8, context_size=2, output_size=6, feedback=(0, 3), tau=[2.0, 3, 4, 5, 6, 7, 8, 9], learn_tau=True, fused=True)
     fused.load_state_dict(plain.state_dict())
     is_init = torch.zeros(3, 40, 1, dtype=torch.bool)
     is_init[:, 0] = True
@@ -570,12 +570,12 @@ def test_a_centred_ctrnn_writes_its_activations_minus_a_half_and_runs_the_same_s
 
 
 def test_the_paper_form_draws_the_parameters_it_always_drew():
-    """``CTRNNModule(1, 10, 3, 3, feedback=(1, 2))``: the sizes, the feedback, the keys and the initial draws."""
+    """``CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2))``: the sizes, the feedback, the keys and the initial draws."""
     module = paper_module()
     cell = module.cell
     assert (cell.input_size, cell.hidden_size, cell.context_size, cell.output_size) == (1, 10, 3, 3)
     assert cell.feedback == (1, 2) and module.out_keys[1] == "ctrnn_context"
-    assert CTRNNModule(1, 10, 3, 3).cell.feedback == ()  # four sizes: no feedback unless named
+    assert CTRNNModule(1, 10, context_size=3, output_size=3).cell.feedback == ()  # four sizes: no feedback unless named
     torch.manual_seed(0)  # the draws, in their order: W_in, W_rec, b_H (1/sqrt(1 + 5)), W_out, b_out (1/sqrt(10))
     b_h, b_o = 1 / math.sqrt(6), 1 / math.sqrt(10)
     expected = [torch.empty(*shape).uniform_(-b, b) for shape, b in
@@ -610,7 +610,7 @@ def test_the_gru_style_call_makes_a_memory_keyed_as_a_gru_module():
     assert module.make_tensordict_primer().primers[STATE].shape == (16,)
     # the very net of the explicit memory form (the PPO recipe's), draw for draw
     torch.manual_seed(1)
-    explicit = CTRNNModule(3, 16, 0, 16, feedback=range(16), context_key=None, out_key="embed")
+    explicit = CTRNNModule(3, 16, context_size=0, output_size=16, feedback=range(16), context_key=None, out_key="embed")
     torch.manual_seed(1)
     gru_style = CTRNNModule(input_size=3, hidden_size=16, in_key="observation", out_key="embed")
     assert gru_style.out_keys == explicit.out_keys and gru_style.cell.feedback == explicit.cell.feedback
@@ -678,7 +678,7 @@ def test_bad_constructor_input_is_an_error_naming_the_argument(kwargs, error, ma
 
 
 def test_the_nan_guard_breaks_no_graph_under_torch_compile():
-    module = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+    module = CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2))
 
     def step(obs, is_init):
         return module(TensorDict({"observation": obs, "is_init": is_init}, obs.shape[:1]))["ctrnn_output"]
@@ -732,3 +732,33 @@ def test_ou_tanh_normal_sample_keeps_the_policys_marginal_and_correlates_it_in_t
         OUTanhNormalSample(-2.0, 2.0, correlation_steps=0.0)
     with pytest.raises(ValueError, match="high > low"):
         OUTanhNormalSample(2.0, -2.0)
+
+
+def test_after_hidden_size_every_argument_is_keyword_only_and_key_pairs_are_refused_as_a_grus():
+    """``GRUModule(2, 64, 1)`` is one layer; ``CTRNNModule(2, 64, 1)`` would have been a context unit: refused."""
+    with pytest.raises(TypeError):
+        CTRNNModule(2, 64, 1)
+    for kwargs in ({"in_key": "observation", "in_keys": ["observation", "h"]},
+                   {"out_key": "embed", "out_keys": ["embed", ("next", "h")]},
+                   {"recurrent_state": "h", "in_keys": ["observation", "h"]}):
+        with pytest.raises(ValueError, match="not both"):
+            CTRNNModule(2, 8, **kwargs)
+    from torchrl.modules import GRUModule
+
+    with pytest.raises(ValueError):
+        GRUModule(2, 8, in_key="observation", in_keys=["observation", "h", "is_init"], out_key="o")
+
+
+def test_gru_like_is_the_agents_memory():
+    """``CTRNNModule.gru_like``: the registry's ``ctrnn`` core with centred features, the same weights for a seed."""
+    from ctrnn_torchrl.modules.cores import make_core
+
+    torch.manual_seed(0)
+    memory = CTRNNModule.gru_like(3, 16, in_key="observation", out_key="actor_embed", recurrent_state="actor_state")
+    torch.manual_seed(0)
+    core = make_core("ctrnn", 3, 16, prefix="actor", settings={"centred": True})
+    assert memory.in_keys == core.in_keys and memory.out_keys == core.out_keys
+    for (name, a), (_, b) in zip(memory.state_dict().items(), core.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert memory.centred and memory.fused and float(memory.cell.tau[0]) == 2.0 and float(memory.cell.psi[0]) == 4.0
+    assert CTRNNModule(3, 16).centred is False and float(CTRNNModule(3, 16).cell.psi[0]) == 10.0  # the paper's

@@ -48,7 +48,7 @@ def test_the_wheel_holds_the_recipes_and_the_shipped_controller_and_installs_the
     names = zipfile.ZipFile(wheel).namelist()
     for name in ("ctrnn_torchrl/recipes/ppo_pomdp.py", "ctrnn_torchrl/recipes/sac_pomdp.py",
                  "ctrnn_torchrl/recipes/pendulum_swingup.py", "ctrnn_torchrl/recipes/play.py",
-                 "ctrnn_torchrl/policies/swingup-seed13.pt", "ctrnn_torchrl/_native/kernels.c"):
+                 "ctrnn_torchrl/policies/swingup-seed13.pt", "ctrnn_torchrl/_native/kernels.c", "ctrnn_torchrl/py.typed"):
         assert name in names, name
     entry_points = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert all(f"{script} = " in entry_points for script in SCRIPTS)
@@ -67,3 +67,21 @@ def test_the_wheel_holds_the_recipes_and_the_shipped_controller_and_installs_the
     out = subprocess.run([sys.executable, "-c", code], cwd=where, env=env, capture_output=True, text=True,
                          check=True).stdout.split()
     assert out[0].startswith(str(target)) and out[1] == "13"
+
+    # a user's file type-checks against the installed package (py.typed), and the positional trap is caught
+    (where / "user.py").write_text(
+        "from ctrnn_torchrl import CTRNNModule, make_core\n"
+        "from ctrnn_torchrl.agents import Task\n"
+        "module: CTRNNModule = CTRNNModule.gru_like(3, 16, in_key='observation', out_key='embed')\n"
+        "paper = CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2))\n"
+        "core = make_core('gru', 3, 8, prefix='actor')\n"
+        "steps: int = Task('Pendulum-v1', (2,)).episode_steps\n")
+    (where / "trap.py").write_text("from ctrnn_torchrl import CTRNNModule\ntrap = CTRNNModule(2, 64, 1)\n")
+    (where / "mypy.ini").write_text("[mypy]\nfollow_imports = silent\nignore_missing_imports = True\n"
+                                    "[mypy-torch.*,torchrl.*,tensordict.*,numpy.*,gymnasium.*]\nfollow_imports = skip\n")
+    mypy = [sys.executable, "-m", "mypy", "--config-file", "mypy.ini", "--cache-dir", str(tmp_path / "mypy")]
+    env = {**os.environ, "MYPYPATH": str(target)}
+    checked = subprocess.run([*mypy, "user.py"], cwd=where, env=env, capture_output=True, text=True)
+    assert checked.returncode == 0, checked.stdout
+    trapped = subprocess.run([*mypy, "trap.py"], cwd=where, env=env, capture_output=True, text=True)
+    assert trapped.returncode == 1 and 'Too many positional arguments for "CTRNNModule"' in trapped.stdout

@@ -205,7 +205,8 @@ class BatchedLearners:
         modules = []
         for seed, cfg in zip(self.seeds, self.configs):
             torch.manual_seed(seed)
-            modules.append(CTRNNModule(obs_size, cfg.hidden_size, cfg.context_size, obs_size + 2,
+            modules.append(CTRNNModule(obs_size, cfg.hidden_size, context_size=cfg.context_size,
+                                       output_size=obs_size + 2,
                                        tau=cfg.unit_tau(obs_size), learn_tau=cfg.learn_tau, psi=cfg.psi,
                                        feedback=tuple(self._units.values())))
         self.params = TensorDict.from_modules(*[m.cell for m in modules], as_module=True)

@@ -161,8 +161,8 @@ def make_core(
     ``"lstm"``: :class:`~torchrl.modules.LSTMModule` (``h`` and ``c``);
     ``"ctrnn"``: :class:`~ctrnn_torchrl.modules.CTRNNModule` with ``hidden_size``
     leaky output units, all fed back through a hidden layer of ``hidden_size``
-    sigmoid units and no context units (``CTRNNModule(input_size, H, 0, H,
-    feedback=range(H))``), with the settings :data:`CTRNN_DEFAULTS` updated by
+    sigmoid units and no context units (:meth:`CTRNNModule.gru_like
+    <ctrnn_torchrl.modules.CTRNNModule.gru_like>`), with the settings :data:`CTRNN_DEFAULTS` updated by
     ``settings``; it runs sequences in its fused BPTT (``fused=True``);
     ``"mlp"``: no memory, ``Linear(input_size, H)`` and a ReLU (no state, no primer).
 
@@ -212,13 +212,8 @@ def _lstm(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key) ->
 
 def _ctrnn(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key, tau, learn_tau, psi, init_gain,
            centred) -> TensorDictModuleBase:
-    h = hidden_size
-    core = CTRNNModule(input_size, h, 0, h, feedback=range(h), tau=tau, learn_tau=learn_tau, psi=psi,
-                       in_key=in_key, out_key=out_key, context_key=None, recurrent_state=f"{prefix}_state", fused=True,
-                       centred=centred)
-    if init_gain > 0:
-        init_ctrnn(core.cell, init_gain)
-    return core
+    return CTRNNModule.gru_like(input_size, hidden_size, tau=tau, learn_tau=learn_tau, psi=psi, init_gain=init_gain,
+                                centred=centred, in_key=in_key, out_key=out_key, recurrent_state=f"{prefix}_state")
 
 
 #: The CTRNN's settings as a memory (``make_core(..., settings=...)`` overrides them): tau in control

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import operator
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDictBase, unravel_key_list
@@ -27,6 +27,8 @@ class _DefaultContextKey:
 
 
 _DEFAULT_CONTEXT_KEY = _DefaultContextKey()
+#: The default of in_key, out_key and recurrent_state: "not given" (given with in_keys / out_keys, an error).
+_UNSET: Any = object()
 
 
 class CTRNNModule(TensorDictModuleBase):
@@ -60,7 +62,7 @@ class CTRNNModule(TensorDictModuleBase):
 
     Two ways to call it:
 
-    * **the paper's form**, all four sizes: ``CTRNNModule(1, 10, 3, 3,
+    * **the paper's form**, all four sizes: ``CTRNNModule(1, 10, context_size=3, output_size=3,
       feedback=(1, 2))`` is the paper's net, 3 readout units
       ``[theta_hat, V, U]`` and 3 context units; only the outputs named in
       ``feedback`` are fed back.
@@ -80,10 +82,11 @@ class CTRNNModule(TensorDictModuleBase):
       the state: the state ``u`` is the ``output_size + context_size`` leaky
       units (the same number as a GRU's in the GRU-style form, where
       ``output_size = hidden_size`` and there is no context).
-    * The positional arguments after ``hidden_size`` are ``context_size`` and
-      ``output_size``, not ``num_layers`` and ``bias``; there is one layer and
-      no ``num_layers``, ``bias``, ``dropout``, ``bidirectional`` or
-      ``python_based``.
+    * Every argument after ``hidden_size`` is keyword-only (a GRU's third
+      positional argument, ``num_layers``, has no counterpart): there is one
+      layer and no ``num_layers``, ``bias``, ``dropout``, ``bidirectional`` or
+      ``python_based``. As with a GRU, ``in_key`` and ``in_keys`` (or ``out_key``
+      and ``out_keys``) together are an error.
     * The state key defaults to ``"recurrent_state_ctrnn"`` (GRU:
       ``"recurrent_state"``), so a CTRNN and a GRU can share an environment;
       ``in_key`` and ``out_key`` have defaults (``"observation"``,
@@ -92,7 +95,10 @@ class CTRNNModule(TensorDictModuleBase):
       ``(num_layers, hidden_size)``; it has the parameters' dtype and device.
     * The outputs are sigmoid activations in ``(0, 1)``, ``0.5`` after a reset
       (a GRU's are in ``(-1, 1)``, ``0`` after a reset), and
-      ``("next", recurrent_state)`` is written at every step (see above).
+      ``("next", recurrent_state)`` is written at every step (see above). The
+      defaults are the paper's (``tau=5``, ``psi=10``); :meth:`gru_like` makes
+      the memory that stands in for a GRU (``tau=2``, ``psi=4``, centred
+      features, a unit-slope init, the fused BPTT).
     * ``dtype=`` is accepted beside ``device=``, and inputs must have the
       parameters' dtype (a ``TypeError`` naming the key otherwise).
     * A non-finite input is refused (``ValueError`` naming the key and batch
@@ -163,7 +169,7 @@ class CTRNNModule(TensorDictModuleBase):
         >>> from ctrnn_torchrl.envs import make_swingup_env
         >>> from ctrnn_torchrl.modules import CTRNNModule
         >>> _ = torch.manual_seed(0)
-        >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))  # the paper's net
+        >>> ctrnn = CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2))  # the paper's net
         >>> ctrnn.in_keys, ctrnn.out_keys
         (['observation', 'recurrent_state_ctrnn', 'is_init'],
          ['ctrnn_output', 'ctrnn_context', ('next', 'recurrent_state_ctrnn')])
@@ -198,17 +204,17 @@ class CTRNNModule(TensorDictModuleBase):
         self,
         input_size: int | None = None,
         hidden_size: int | None = None,
+        *,
         context_size: int | None = None,
         output_size: int | None = None,
-        *,
         tau: float | Sequence[float] | torch.Tensor = 5.0,
         learn_tau: bool = False,
         psi: float = 10.0,
         feedback: Sequence[int] | None = None,
-        in_key: NestedKey = "observation",
-        out_key: NestedKey = "ctrnn_output",
+        in_key: NestedKey = _UNSET,  # type: ignore[assignment]
+        out_key: NestedKey = _UNSET,  # type: ignore[assignment]
         context_key: NestedKey | None = _DEFAULT_CONTEXT_KEY,
-        recurrent_state: NestedKey = "recurrent_state_ctrnn",
+        recurrent_state: NestedKey = _UNSET,  # type: ignore[assignment]
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
         default_recurrent_mode: bool | None = None,
@@ -248,20 +254,23 @@ class CTRNNModule(TensorDictModuleBase):
                       if not (isinstance(value, (bool, int, float)) and value == _CELL_DEFAULTS[name])]
             if given:
                 raise ValueError(f"A CTRNNCell instance cannot be passed along with {', '.join(given)}.")
+        if in_keys is not None and (in_key is not _UNSET or recurrent_state is not _UNSET):
+            raise ValueError("Pass either in_keys or in_key/recurrent_state, not both.")
+        if out_keys is not None and (out_key is not _UNSET or context_key_given or recurrent_state is not _UNSET):
+            raise ValueError("Pass either out_keys or out_key/context_key/recurrent_state, not both.")
+        in_key = "observation" if in_key is _UNSET else in_key
+        out_key = "ctrnn_output" if out_key is _UNSET else out_key
+        recurrent_state = "recurrent_state_ctrnn" if recurrent_state is _UNSET else recurrent_state
         for name, key in (("in_key", in_key), ("out_key", out_key), ("recurrent_state", recurrent_state)):
             _check_key(name, key)
         if context_key is not None:
             _check_key("context_key", context_key)
         if in_keys is None:
             in_keys = [in_key, recurrent_state]
-        elif in_key != "observation" or recurrent_state != "recurrent_state_ctrnn":
-            raise ValueError("Pass either in_keys or in_key/recurrent_state, not both.")
         if out_keys is None:
             out_keys = [out_key, ("next", recurrent_state)]
             if context_key is not None:
                 out_keys.insert(1, context_key)
-        elif out_key != "ctrnn_output" or context_key_given or recurrent_state != "recurrent_state_ctrnn":
-            raise ValueError("Pass either out_keys or out_key/context_key/recurrent_state, not both.")
         in_keys = unravel_key_list(list(in_keys))
         out_keys = unravel_key_list(list(out_keys))
         if len(in_keys) == 2:
@@ -283,6 +292,31 @@ class CTRNNModule(TensorDictModuleBase):
         self.fused = bool(fused)
         self.centred = bool(centred)
 
+    @classmethod
+    def gru_like(cls, input_size: int, hidden_size: int, **kwargs) -> "CTRNNModule":
+        """A memory where a :class:`~torchrl.modules.GRUModule` would stand: the settings the agents use.
+
+        ``hidden_size`` leaky units, all fed back, no context units; ``tau=2``, ``psi=4``, features centred
+        (``(-0.5, 0.5)``, 0 after a reset, as a GRU's), weights drawn at unit slope
+        (:func:`~ctrnn_torchrl.modules.cores.init_ctrnn` with gain 4) and the fused BPTT; ``kwargs``
+        (``in_key``, ``out_key``, ``recurrent_state``, ``tau``, ...) change any of them. The paper's
+        defaults stay those of the constructor.
+
+        Examples:
+            >>> memory = CTRNNModule.gru_like(3, 16, in_key="observation", out_key="embed")
+            >>> memory.centred, memory.fused, float(memory.cell.psi[0]), memory.out_keys[0]
+            (True, True, 4.0, 'embed')
+        """
+        from .cores import init_ctrnn
+
+        gain = kwargs.pop("init_gain", 4.0)
+        options = {"tau": 2.0, "psi": 4.0, "centred": True, "fused": True, "context_key": None, **kwargs}
+        module = cls(input_size, hidden_size, context_size=0, output_size=hidden_size,
+                     feedback=range(hidden_size), **options)
+        if gain:
+            init_ctrnn(module.cell, gain)
+        return module
+
     def make_tensordict_primer(self):
         """Makes the :class:`~torchrl.envs.TensorDictPrimer` of the recurrent state.
 
@@ -295,7 +329,7 @@ class CTRNNModule(TensorDictModuleBase):
 
         Examples:
             >>> from ctrnn_torchrl.modules import CTRNNModule
-            >>> ctrnn = CTRNNModule(1, 10, 3, 3, feedback=(1, 2))
+            >>> ctrnn = CTRNNModule(1, 10, context_size=3, output_size=3, feedback=(1, 2))
             >>> primer = ctrnn.make_tensordict_primer()
             >>> primer.primers["recurrent_state_ctrnn"].shape
             torch.Size([6])
