@@ -115,3 +115,35 @@ def test_learners_in_simd_lanes_compute_what_they_compute_one_by_one():
         results[0][2].pop("per_learner"), results[1][2].pop("per_learner"))
     assert lanes == alone
     assert all(torch.equal(lanes_per[k], alone_per[k]) for k in lanes_per) and lanes_per["loss_value"].shape == (18,)
+
+
+def test_torch_compile_traces_the_native_scan_whole_and_equals_eager():
+    """The fused scan's native kernels are torch.library custom ops with fake implementations: ``fullgraph=True``
+    compiles a fused CTRNN, forward and backward, to eager's values."""
+    from tensordict import TensorDict
+    from torchrl.modules import set_recurrent_mode
+
+    from ctrnn_torchrl import CTRNNModule
+    from ctrnn_torchrl import _native
+
+    if not _native.available():
+        pytest.skip("the native kernels are not built")
+    torch.manual_seed(0)
+    module = CTRNNModule.gru_like(3, 8, in_key="observation", out_key="embed")
+    init = torch.zeros(4, 12, 1, dtype=torch.bool)
+    init[:, 0] = init[2, 7] = True
+    td = TensorDict({"observation": torch.rand(4, 12, 3), "recurrent_state_ctrnn": torch.zeros(4, 12, 8),
+                     "is_init": init}, [4, 12])
+
+    def loss(data):
+        with set_recurrent_mode(True):
+            return module(data.clone())["embed"].pow(2).sum()
+
+    eager = loss(td)
+    eager_grads = torch.autograd.grad(eager, list(module.parameters()))
+    compiled = torch.compile(loss, fullgraph=True)
+    out = compiled(td)
+    grads = torch.autograd.grad(out, list(module.parameters()))
+    torch.testing.assert_close(out, eager)
+    for a, b in zip(grads, eager_grads):
+        torch.testing.assert_close(a, b)

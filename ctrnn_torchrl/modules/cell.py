@@ -214,7 +214,7 @@ class CTRNNCell(nn.Module):
         return (
             self.w_in.dim() <= 3 and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
             and all(p.dtype == x.dtype for p in (self.w_in, self.w_rec, self.w_out)) and _native.available()
-            and not torch._C._functorch.is_functorch_wrapped_tensor(x)
+            and (torch.compiler.is_compiling() or not torch._C._functorch.is_functorch_wrapped_tensor(x))
         )
 
     def _native(self, x, u, is_init, active) -> tuple[torch.Tensor, torch.Tensor]:

@@ -93,55 +93,96 @@ def fused_scan_states(
     return _FusedScan.apply(drive, u, reset, w_rec, w_out, b_out, decay, gain, offset, rec)
 
 
-class _NativeScan(torch.autograd.Function):
-    """The recurrence and its BPTT in the native kernels (:mod:`ctrnn_torchrl._native`): states and activations.
+def _shape(x, w_in, w_out, rec):
+    from .. import _native
 
-    Shapes: ``x [E, B, T, I]``, ``u0 [E, B, S]``, weights ``w_in [E, I, H]``,
-    ``w_rec [E, R, H]``, ``b_h [E, H]``, ``w_out [E, H, S]``, ``b_out, decay,
-    gain, offset [E, S]``; ``reset [E, B, T]`` and ``active [E, B]`` are uint8
-    or ``None``. Returns ``(states, act)``, each ``[E, B, T, S]``.
-    """
+    E, B, T, I = x.shape
+    return _native.Shape(E, B, T, I, w_in.shape[-1], w_out.shape[-1], rec.numel(), _native.ptr(rec))
 
-    @staticmethod
-    def forward(ctx, x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec):
-        from .. import _native
 
-        E, B, T, I = x.shape
-        S = w_out.shape[-1]
-        shape = _native.Shape(E, B, T, I, w_in.shape[-1], S, rec.numel(), _native.ptr(rec))
-        params = [t.contiguous() for t in (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)]
-        x, u0 = x.contiguous(), u0.contiguous()
-        new = x.new_empty
-        states, act = new(E, B, T, S), new(E, B, T, S)
-        # what BPTT reads of each step: the recurrent inputs, the hidden units, y, the state entering it
-        saved = new(E, B, T, rec.numel()), new(E, B, T, w_in.shape[-1]), new(E, B, T, S), new(E, B, T, S)
-        scan = _native.Scan(*map(_native.ptr, (x, u0, reset, active, states, act, *saved)))
-        _native.kernel("scan_forward", x.dtype)(shape, _native.net(params), scan)
-        ctx.save_for_backward(x, act, *saved, *params)
-        ctx.extra = (reset, active, rec, shape)
-        return states, act
+# The recurrence and its BPTT in the native kernels (:mod:`ctrnn_torchrl._native`), as two torch.library custom
+# ops with fake (meta) implementations and an autograd formula: torch.compile traces them into its graph
+# (fullgraph=True) instead of breaking it at a ctypes call. Shapes: x [E, B, T, I], u0 [E, B, S], weights
+# w_in [E, I, H], w_rec [E, R, H], b_h [E, H], w_out [E, H, S], b_out, decay, gain, offset [E, S]; reset [E, B, T]
+# and active [E, B] uint8 or None. The forward returns the states and activations [E, B, T, S] and what BPTT
+# reads of each step (the recurrent inputs, the hidden units, y, the state entering it).
 
-    @staticmethod
-    def backward(ctx, g_states, g_act):
-        from .. import _native
 
-        x, act, *saved_and_params = ctx.saved_tensors
-        saved, params = saved_and_params[:4], saved_and_params[4:]
-        reset, active, rec, shape = ctx.extra
-        E, B, T, I = x.shape
-        g_x = x.new_empty(E, B, T, I) if ctx.needs_input_grad[0] else None
-        grads = [g_x, x.new_empty(E, B, act.shape[-1])] + [torch.empty_like(p) for p in params]
-        g_states = None if g_states is None else g_states.contiguous()
-        g_act = None if g_act is None else g_act.contiguous()
-        scan = _native.Scan(*map(_native.ptr, (x, None, reset, active, None, act, *saved, g_states, g_act, *grads[:2])),
-                            grad=_native.net(grads[2:]))
-        _native.kernel("scan_backward", x.dtype)(shape, _native.net(params), scan)
-        return (*grads, None, None, None)
+@torch.library.custom_op("ctrnn_torchrl::scan_forward", mutates_args=())
+def _scan_forward(x: torch.Tensor, u0: torch.Tensor, w_in: torch.Tensor, w_rec: torch.Tensor, b_h: torch.Tensor,
+                  w_out: torch.Tensor, b_out: torch.Tensor, decay: torch.Tensor, gain: torch.Tensor,
+                  offset: torch.Tensor, reset: torch.Tensor | None, active: torch.Tensor | None, rec: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    from .. import _native
+
+    E, B, T, _ = x.shape
+    S, H = w_out.shape[-1], w_in.shape[-1]
+    params = [t.contiguous() for t in (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)]
+    x, u0 = x.contiguous(), u0.contiguous()
+    new = x.new_empty
+    states, act = new(E, B, T, S), new(E, B, T, S)
+    saved = new(E, B, T, rec.numel()), new(E, B, T, H), new(E, B, T, S), new(E, B, T, S)
+    scan = _native.Scan(*map(_native.ptr, (x, u0, reset, active, states, act, *saved)))
+    _native.kernel("scan_forward", x.dtype)(_shape(x, w_in, w_out, rec), _native.net(params), scan)
+    return states, act, *saved
+
+
+@_scan_forward.register_fake
+def _(x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec):
+    E, B, T, _ = x.shape
+    S, H = w_out.shape[-1], w_in.shape[-1]
+    new = x.new_empty
+    return new(E, B, T, S), new(E, B, T, S), new(E, B, T, rec.shape[0]), new(E, B, T, H), new(E, B, T, S), \
+        new(E, B, T, S)
+
+
+@torch.library.custom_op("ctrnn_torchrl::scan_backward", mutates_args=())
+def _scan_backward(x: torch.Tensor, act: torch.Tensor, r: torch.Tensor, h: torch.Tensor, y: torch.Tensor,
+                   prev: torch.Tensor, w_in: torch.Tensor, w_rec: torch.Tensor, b_h: torch.Tensor, w_out: torch.Tensor,
+                   b_out: torch.Tensor, decay: torch.Tensor, gain: torch.Tensor, offset: torch.Tensor,
+                   reset: torch.Tensor | None, active: torch.Tensor | None, rec: torch.Tensor, g_states: torch.Tensor,
+                   g_act: torch.Tensor) -> list[torch.Tensor]:
+    from .. import _native
+
+    params = [t.contiguous() for t in (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)]
+    E, B, T, I = x.shape
+    grads = [x.new_empty(E, B, T, I), x.new_empty(E, B, act.shape[-1])] + [torch.empty_like(p) for p in params]
+    scan = _native.Scan(*map(_native.ptr, (x, None, reset, active, None, act, r, h, y, prev, g_states.contiguous(),
+                                           g_act.contiguous(), *grads[:2])), grad=_native.net(grads[2:]))
+    _native.kernel("scan_backward", x.dtype)(_shape(x, w_in, w_out, rec), _native.net(params), scan)
+    return grads
+
+
+@_scan_backward.register_fake
+def _(x, act, r, h, y, prev, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec, g_states, g_act):
+    E, B, T, I = x.shape
+    params = (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)
+    return [x.new_empty(E, B, T, I), x.new_empty(E, B, act.shape[-1])] + [torch.empty_like(p) for p in params]
+
+
+def _scan_setup(ctx, inputs, output):
+    x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec = inputs
+    states, act, r, h, y, prev = output
+    ctx.save_for_backward(x, act, r, h, y, prev, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)
+    ctx.extra = (reset, active, rec)
+
+
+def _scan_grad(ctx, g_states, g_act, *unused):
+    x, act, r, h, y, prev, *params = ctx.saved_tensors
+    reset, active, rec = ctx.extra
+    g_states = torch.zeros_like(act) if g_states is None else g_states
+    g_act = torch.zeros_like(act) if g_act is None else g_act
+    g_x, g_u0, *g_params = _scan_backward(x, act, r, h, y, prev, *params, reset, active, rec, g_states, g_act)
+    return (g_x, g_u0, *g_params, None, None, None)
+
+
+_scan_forward.register_autograd(_scan_grad, setup_context=_scan_setup)
 
 
 def native_scan(x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec):
-    """``(states, act)`` ``[E, B, T, S]`` by the native kernels; see :class:`_NativeScan` for the shapes."""
-    return _NativeScan.apply(x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec)
+    """``(states, act)`` ``[E, B, T, S]`` by the native kernels, a custom op ``torch.compile`` traces (shapes above)."""
+    states, act, *_ = _scan_forward(x, u0, w_in, w_rec, b_h, w_out, b_out, decay, gain, offset, reset, active, rec)
+    return states, act
 
 
 def stable_sigmoid(x: torch.Tensor) -> torch.Tensor:
