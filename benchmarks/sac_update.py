@@ -34,7 +34,8 @@ def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
     torch.manual_seed(0)
     agent = sac.SACAgent(p.config, p.task, kind, p.settings[kind], p.units[kind], 0, torch.device("cpu"))
     buffer = agent.buffer
-    collector = Collector(agent.collector.env, agent.policy, frames_per_batch=120, total_frames=1200)
+    fpb = agent.frames_per_batch
+    collector = Collector(agent.collector.env, agent.policy, frames_per_batch=fpb, total_frames=10 * fpb)
     t0, steps = time.perf_counter(), 0
     for i, batch in enumerate(collector):
         if i == 1:  # the first trial builds the collector: time the other nine

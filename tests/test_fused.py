@@ -147,3 +147,22 @@ def test_torch_compile_traces_the_native_scan_whole_and_equals_eager():
     torch.testing.assert_close(out, eager)
     for a, b in zip(grads, eager_grads):
         torch.testing.assert_close(a, b)
+
+
+def test_the_native_scan_takes_inputs_that_are_not_contiguous():
+    """A slice of a replayed batch is a strided view: the custom ops take it as the autograd.Function did."""
+    from ctrnn_torchrl import _native
+    from ctrnn_torchrl.modules import CTRNNCell
+
+    if not _native.available():
+        pytest.skip("the native kernels are not built")
+    torch.manual_seed(0)
+    cell = CTRNNCell(2, 6, 0, 6, feedback=tuple(range(6)))
+    x = torch.rand(3, 10, 4)[..., 1:3]  # not contiguous
+    u = torch.zeros(3, 6)
+    states = cell.scan_states(x, u, fused=True)
+    reference = cell.scan_states(x.contiguous(), u, fused=False)
+    torch.testing.assert_close(states, reference)
+    (g,) = torch.autograd.grad(states.sum(), [cell.w_rec])
+    (g_ref,) = torch.autograd.grad(reference.sum(), [cell.w_rec])
+    torch.testing.assert_close(g, g_ref)

@@ -436,3 +436,47 @@ def test_the_swingups_and_pendulums_ctrnn_centres_its_features_unless_set_otherw
     assert not ctrnn("--env-id", "MountainCarContinuous-v0")["centred"]  # elsewhere CTRNN_DEFAULTS'
     _, agent = build(["--env", "swingup", "--hidden", "8", "--head", "16"], "ctrnn")
     assert agent.actor_core.centred and agent.critic_core.centred and agent.spec["settings"]["centred"]
+
+
+def test_several_swingups_at_once_replay_slices_that_never_cross_an_episode_or_an_env():
+    """--num-envs 3: each batch stores env after env, so an episode that runs on past a batch (its trial cut short
+    by an over-rotation, the next one begun) lies in two runs; a slice stays within one run of one trajectory."""
+    _, agent = build(flags(TINY, num_envs=3, frames_per_batch=360, slices=64, slice_len=40, buffer=4000))
+    assert agent.collector.env.batch_size == (3,)
+    batch = next(iter(agent.collector))
+    agent.collector.shutdown()
+    assert batch.shape == (3, 120) and "traj_ids" in batch["collector"].keys()
+
+    def run(traj, first_step, n, ends):
+        done = torch.zeros(n, 1, dtype=torch.bool)
+        done[-1] = ends
+        return TensorDict({"observation": torch.rand(n, 1), "action": torch.rand(n, 1), "step_count": torch.arange(
+            first_step, first_step + n).unsqueeze(-1), "is_init": torch.zeros(n, 1, dtype=torch.bool),
+            "collector": {"traj_ids": torch.full((n,), traj)},
+            "next": {"observation": torch.rand(n, 1), "reward": torch.rand(n, 1), "done": done,
+                     "terminated": done.clone(), "is_init": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+    # batch 0: env 0 over-rotates at step 50, its next trial (traj 3) begins; envs 1, 2 whole trials
+    # batch 1: env 0's traj 3 runs on (steps 70-119 of it), then traj 4; env 1 and 2 new trials
+    layout = [run(0, 0, 50, True), run(3, 0, 70, False), run(1, 0, 120, True), run(2, 0, 120, True),
+              run(3, 70, 50, True), run(4, 0, 70, False), run(5, 0, 120, True), run(6, 0, 120, True)]
+    agent.buffer.extend(torch.cat(layout))
+    for seed in range(5):
+        torch.manual_seed(seed)
+        sample = agent.sample()
+        mask = sample["collector", "mask"]
+        traj, steps = sample["collector", "traj_ids"], sample["step_count"].squeeze(-1)
+        for k in range(sample.shape[0]):
+            real = mask[k]
+            assert (traj[k][real] == traj[k][real][0]).all()  # one trajectory
+            assert ((steps[k][real][1:] - steps[k][real][:-1]) == 1).all()  # its consecutive steps, one run
+            assert not sample["next", "done"][k][real][:-1].any()  # an episode's end can only close a slice
+
+
+def test_a_run_collects_from_several_envs_and_counts_every_envs_steps(tmp_path):
+    assert sac.main(["--core", "gru", "--out", str(tmp_path), "--num-envs", "2"] +
+                    flags(TINY, frames_per_batch=240, frames=720, init_random_frames=240)) == 0
+    m = json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())
+    assert m["frames"] == 720 and m["updates"] == 72  # utd 0.1 x 240 steps a batch (every env's)
+    with pytest.raises(SystemExit):
+        parse(["--env", "swingup", "--num-envs", "7"])  # 120 steps a batch do not split into 7 envs

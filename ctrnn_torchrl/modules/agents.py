@@ -27,7 +27,7 @@ from torchrl.modules.models.exploration import gSDEModule
 from .cores import make_core
 
 __all__ = ["ACTIVATIONS", "NormalizeObservation", "PPOActor", "QHead", "actor_from_spec", "mean_actor", "policy_from_spec",
-           "ppo_actor", "tanh_actor"]
+           "ppo_actor", "primers_of", "tanh_actor"]
 
 #: The heads' activations by name.
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
@@ -54,6 +54,14 @@ class QHead(nn.Module):
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         """``Q`` of the inputs concatenated on the last dim (the features, any other inputs, the action last)."""
         return self.net(torch.cat(inputs, -1))
+
+
+def primers_of(module) -> list:
+    """The recurrent states' primers of ``module``'s cores, as a list for ``append_transform`` (none for an MLP)."""
+    from torchrl.modules.utils import get_primers_from_module
+
+    primer = get_primers_from_module(module, warn=False)
+    return [] if primer is None else [primer]
 
 
 def _concat(*inputs: torch.Tensor) -> torch.Tensor:

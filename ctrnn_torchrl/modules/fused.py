@@ -145,10 +145,12 @@ def _scan_backward(x: torch.Tensor, act: torch.Tensor, r: torch.Tensor, h: torch
     from .. import _native
 
     params = [t.contiguous() for t in (w_in, w_rec, b_h, w_out, b_out, decay, gain, offset)]
+    # every tensor the kernels read held by a name until they ran (a pointer to a temporary would dangle)
+    x, act, r, h, y, prev, g_states, g_act = (t.contiguous() for t in (x, act, r, h, y, prev, g_states, g_act))
     E, B, T, I = x.shape
     grads = [x.new_empty(E, B, T, I), x.new_empty(E, B, act.shape[-1])] + [torch.empty_like(p) for p in params]
-    scan = _native.Scan(*map(_native.ptr, (x, None, reset, active, None, act, r, h, y, prev, g_states.contiguous(),
-                                           g_act.contiguous(), *grads[:2])), grad=_native.net(grads[2:]))
+    scan = _native.Scan(*map(_native.ptr, (x, None, reset, active, None, act, r, h, y, prev, g_states, g_act,
+                                           *grads[:2])), grad=_native.net(grads[2:]))
     _native.kernel("scan_backward", x.dtype)(_shape(x, w_in, w_out, rec), _native.net(params), scan)
     return grads
 

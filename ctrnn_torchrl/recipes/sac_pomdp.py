@@ -35,14 +35,13 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
-from torchrl.modules.utils import get_primers_from_module
 from torchrl.objectives import SoftUpdate
 
 from ..agents import Agent, AgentConfig, collector_devices, main as agent_main, setting
 from ..agents.cli import build_parser as agent_parser
 from ..data import pad_slices
 from ..envs.pomdp import SWINGUP
-from ..modules.agents import QHead, tanh_actor
+from ..modules.agents import QHead, primers_of as primers, tanh_actor
 from ..modules.cores import get_core, make_core
 from ..modules.exploration import OUTanhNormalSample
 from ..objectives.recurrent_sac import RecurrentSACLoss, sb3_target_entropy
@@ -56,7 +55,8 @@ class SACConfig(AgentConfig):
 
     frames: int = setting(96_000, "environment steps per run (the swing-up's 96000: 800 trials)", low=1)
     head: int = setting(256, "units of each of the two hidden layers of the heads", low=1)
-    frames_per_batch: int = setting(200, "steps collected between rounds of updates", low=1)
+    frames_per_batch: int = setting(200, "steps collected between rounds of updates, over all envs", low=1)
+    num_envs: int = setting(1, "envs collected at once (one batched env; --utd counts every env's steps)", low=1)
     init_random_frames: int = setting(5000, "steps of uniformly random actions first", low=0)
     slices: int = setting(8, "slices per update", low=1)
     slice_len: int = setting(32, "steps per slice (L)", low=1)
@@ -79,6 +79,9 @@ class SACConfig(AgentConfig):
             raise ValueError(f"burn_in: {self.burn_in} must lie in [0, slice_len {self.slice_len})")
         if self.buffer < self.slices * self.slice_len:
             raise ValueError(f"buffer: {self.buffer} must hold one batch of slices x slice_len steps")
+        if self.frames_per_batch % self.num_envs:
+            raise ValueError(f"frames_per_batch: {self.frames_per_batch} must be a whole number of steps of each of "
+                             f"the {self.num_envs} envs (num_envs)")
 
 
 #: Per task; why each departure from sb3's SAC (rad, OU noise, keep, gamma 0.9): docs/sac_pomdp.md.
@@ -91,12 +94,6 @@ TASK_DEFAULTS = {
 CORE_DEFAULTS = {SWINGUP: {"ctrnn": dict(centred=True, psi=8.0)}, "Pendulum-v1": {"ctrnn": dict(centred=True, psi=8.0)}}
 #: TorchRL >= 0.15's SliceSampler pads short slices itself (``output_layout="batch_time"``); on 0.14 pad_slices does.
 BATCH_TIME = "output_layout" in inspect.signature(SliceSampler.__init__).parameters
-
-
-def primers(module) -> list:
-    """The recurrent state's primers of ``module``'s cores (none for an MLP)."""
-    primer = get_primers_from_module(module, warn=False)
-    return [] if primer is None else [primer]
 
 
 class SACAgent(Agent):
@@ -112,7 +109,7 @@ class SACAgent(Agent):
     def __init__(self, config: SACConfig, task, core: str, settings: dict, units: int, seed: int, device) -> None:
         super().__init__(config, task, core, settings, units)
         self._recurrent = get_core(core).recurrent
-        env = task.make_env(1, 1000 * seed)
+        env = task.make_env(config.num_envs, 1000 * seed)
         self.obs_size = env.observation_spec_unbatched["observation"].shape[-1]
         spec = env.action_spec_unbatched
         self.actor_core = make_core(core, self.obs_size, units, prefix="actor", settings=settings)
@@ -145,7 +142,10 @@ class SACAgent(Agent):
         self.trained = actor_params + critic_params
         self.updater = SoftUpdate(self.loss, tau=config.tau)
         layout = {"output_layout": "batch_time"} if BATCH_TIME else {}
-        sampler = SliceSampler(slice_len=config.slice_len, end_key=("next", "done"), strict_length=False, **layout)
+        # one env: a trajectory ends at its done; several: each batch stores env after env, so an episode's steps
+        # are contiguous within a batch only, and a slice stays within one run of one trajectory id
+        ends = {"end_key": ("next", "done")} if config.num_envs == 1 else {"traj_key": ("collector", "traj_ids")}
+        sampler = SliceSampler(slice_len=config.slice_len, strict_length=False, **ends, **layout)
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer, device=device), sampler=sampler,
                                              batch_size=config.slices * config.slice_len)
         self.frames_per_batch = config.frames_per_batch
@@ -190,8 +190,8 @@ class SACAgent(Agent):
                 self.updates += 1
         if not stats:
             return {}
-        out = {key: torch.stack([s[key] for s in stats]).mean().item() for key in stats[0]}
-        return {**out, "alpha": self.loss.log_alpha.exp().item()}
+        return {**{key: torch.stack([s[key] for s in stats]).mean().item() for key in stats[0]},
+                "alpha": self.loss.log_alpha.exp().item()}
 
     def parameters(self):
         return self.trained
