@@ -32,9 +32,10 @@ reproduce: $(STAMP)
 	$(PY) recipes/pendulum_swingup.py --seeds 0-4 --max-trials 6400 --until-balanced --out runs/reproduce
 
 # the test suite also runs the Ray Tune sweep (tests/test_sweep.py), the sb3 peer (tests/test_peers.py) and the
-# POMDP suite's pieces (tests/test_suite.py): the optional extras `ray`, `peers` and `suite`
+# POMDP suite's pieces (tests/test_suite.py) and builds the documentation (tests/test_docs.py): the optional
+# extras `ray`, `peers`, `suite` and `docs`
 $(VENV)/.installed-ray: $(STAMP) pyproject.toml
-	$(PY) -m pip install -q -e ".[test,ray,peers,suite]"
+	$(PY) -m pip install -q -e ".[test,ray,peers,suite,docs]"
 	touch $@
 
 # CTRNN_TORCHRL_REQUIRE_NATIVE=1: a failed build of the native kernels fails the suite (tests/conftest.py)
@@ -54,4 +55,4 @@ test-oldest: $(OLDEST_STAMP)
 	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(OLDEST_PY) -m pytest -m "not slow"
 
 clean:
-	rm -rf $(VENV) $(OLDEST) runs
+	rm -rf $(VENV) $(OLDEST) runs site

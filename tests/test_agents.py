@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from tests.helpers import flags
 import torch
 
 from ctrnn_torchrl.agents import AgentRun, Task, plan
@@ -33,18 +35,6 @@ SAC_SWINGUP = ["--env", "swingup", "--core", "gru", "--hidden", "8", "--head", "
 PPO_PENDULUM = ["--env-id", "Pendulum-v1", "--core", "gru", "--num-envs", "2", "--steps", "64", "--batch-size", "64",
                 "--seq-len", "32", "--epochs", "1", "--hidden", "8", "--head", "16", "--frames", "512", "--evals", "2",
                 "--eval-episodes", "2", "--no-progress"]
-
-
-def flags(base: list[str], **changes) -> list[str]:
-    """``base`` with each ``--name value`` of ``changes`` replaced (or appended)."""
-    out = list(base)
-    for name, value in changes.items():
-        flag = "--" + name.replace("_", "-")
-        if flag in out:
-            out[out.index(flag) + 1] = str(value)
-        else:
-            out += [flag, str(value)]
-    return out
 
 
 def _env() -> dict:

@@ -126,5 +126,7 @@ def test_check_hide_names_the_index_and_the_size():
         check_hide("CartPole-v1", [1, 4])
     with pytest.raises(ValueError, match="not a registered Gymnasium id"):
         check_hide("NoSuchTask-v0", [0])
-    with pytest.raises(ValueError, match="one-dimensional box observation"):
-        check_hide("FrozenLake-v1", [0])
+    # an observation that is not a box is seen one-hot and flattened: FrozenLake's Discrete(16) has 16 entries
+    assert check_hide("FrozenLake-v1", [15]) == [15]
+    with pytest.raises(ValueError, match="out of range for FrozenLake-v1's observation of size 16"):
+        check_hide("FrozenLake-v1", [16])

@@ -2,6 +2,8 @@
 import json
 
 import pytest
+
+from tests.helpers import flags
 import torch
 from tensordict import TensorDict
 
@@ -21,18 +23,6 @@ torch.set_num_threads(1)
 def parse(argv):
     """The plan of ``ctrnn-sac ARGV`` (nothing built)."""
     return plan(sac.SACAgent, [*argv, "--out", "/tmp/ctrnn-torchrl-never"])
-
-
-def flags(base, **changes):
-    """``base`` with each ``--name value`` of ``changes`` replaced (or appended)."""
-    out = list(base)
-    for name, value in changes.items():
-        flag = "--" + name.replace("_", "-")
-        if flag in out:
-            out[out.index(flag) + 1] = str(value)
-        else:
-            out += [flag, str(value)]
-    return out
 
 
 def build(argv, core="gru"):

@@ -127,3 +127,25 @@ def test_the_aggregate_of_a_hand_made_table():
     assert normalise([5.0], random=0.0, reference=10.0).tolist() == [0.5]
     with pytest.raises(ValueError):
         normalise([1.0], random=2.0, reference=1.0)
+
+
+def test_the_ctrnns_levers_are_core_settings():
+    """A spread of time constants, context units, learnt tau, the gain: settings of the registry's ctrnn core (the
+    paper's defaults stay CTRNNModule's own)."""
+    from ctrnn_torchrl.modules.cores import make_core, parse_core_settings
+
+    spread = make_core("ctrnn", 2, 8, prefix="a", settings={"tau_spread": [1.5, 12.0]})
+    taus = spread.cell.tau.tolist()
+    assert taus[0] == pytest.approx(1.5) and taus[-1] == pytest.approx(12.0) and taus == sorted(taus)
+    context = make_core("ctrnn", 2, 8, prefix="a", settings={"context": 3})
+    assert context.cell.context_size == 3 and context.make_tensordict_primer().primers["a_state"].shape == (11,)
+    from tensordict import TensorDict
+
+    step = TensorDict({"observation": torch.rand(4, 2), "a_state": torch.zeros(4, 11),
+                       "is_init": torch.ones(4, 1, dtype=torch.bool)}, [4])
+    assert context(step)["a_embed"].shape == (4, 8)  # the features are the outputs; the context is state
+    learnt = make_core("ctrnn", 2, 8, prefix="a", settings={"learn_tau": True, "tau": 3.0, "psi": 8.0})
+    assert learnt.cell.learn_tau and float(learnt.cell.psi[0]) == 8.0
+    for bad in (["tau_spread=[10,2]"], ["context=-1"], ["tau_spread=[0.5,4]"]):
+        with pytest.raises(ValueError):
+            parse_core_settings("ctrnn", bad, 8)

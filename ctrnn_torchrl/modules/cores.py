@@ -18,7 +18,6 @@ Examples:
 """
 from __future__ import annotations
 
-import ast
 import dataclasses
 import math
 from types import MappingProxyType
@@ -119,21 +118,10 @@ def parse_core_settings(kind: str, items: Sequence[str] | Mapping[str, Any], hid
         >>> parse_core_settings("gru", [], 64)
         {}
     """
+    from ..lifecycle.cli import parse_assignments
+
     core = get_core(kind)
-    if isinstance(items, Mapping):
-        given = dict(items)
-    else:
-        given = {}
-        for item in items:
-            name, sep, text = item.partition("=")
-            if not sep or not name:
-                raise ValueError(f"expected NAME=VALUE, got {item!r}")
-            if name in given:
-                raise ValueError(f"{name} is set twice: set it once")
-            try:
-                given[name] = ast.literal_eval(text)
-            except (ValueError, SyntaxError, MemoryError, RecursionError):
-                raise ValueError(f"{name}: not a Python literal: {text!r}") from None
+    given = dict(items) if isinstance(items, Mapping) else parse_assignments(items)  # values: Python literals
     out = dict(core.settings)
     for source in (dict(base or {}), given):
         unknown = sorted(set(source) - set(core.settings))
@@ -211,19 +199,25 @@ def _lstm(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key) ->
 
 
 def _ctrnn(input_size: int, hidden_size: int, *, prefix: str, in_key, out_key, tau, learn_tau, psi, init_gain,
-           centred) -> TensorDictModuleBase:
+           centred, tau_spread=None, context=0) -> TensorDictModuleBase:
+    if context:  # one time constant for the outputs and the context units alike, or the outputs' then the context's
+        tau = tau if not isinstance(tau, list) else tau + [tau[-1]] * context
     return CTRNNModule.gru_like(input_size, hidden_size, tau=tau, learn_tau=learn_tau, psi=psi, init_gain=init_gain,
-                                centred=centred, in_key=in_key, out_key=out_key, recurrent_state=f"{prefix}_state")
+                                centred=centred, in_key=in_key, out_key=out_key, recurrent_state=f"{prefix}_state",
+                                context_size=context)
 
 
 #: The CTRNN's settings as a memory (``make_core(..., settings=...)`` overrides them): tau in control
 #: steps (one value, or one per unit), learnt or not, the gain psi of Eq. 9, and the init gain of
 #: :func:`init_ctrnn` (0: the cell's own init), and whether the features are centred
-#: (``CTRNNModule(centred=True)``: the activations minus 0.5, zero after a reset).
-CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0, "centred": False}
+#: (``CTRNNModule(centred=True)``: the activations minus 0.5, zero after a reset); ``tau_spread=[low, high]``
+#: puts one tau per unit log-evenly from fast to slow in place of ``tau``; ``context`` adds that many context
+#: units to the state (recurrent, not among the features).
+CTRNN_DEFAULTS = {"tau": 2.0, "learn_tau": False, "psi": 4.0, "init_gain": 4.0, "centred": False,
+                  "tau_spread": None, "context": 0}
 #: The agents' ``--set`` help: the registered cores' settings.
-SET_HELP = ("the core's settings, e.g. for the CTRNN tau=5, tau=[...] (one per unit), learn_tau=True, psi=4, "
-            "init_gain=4, centred=True")
+SET_HELP = ("the core's settings, e.g. for the CTRNN tau=5, tau=[...] (one per unit), tau_spread=[1.5,10] (one per "
+            "unit, fast to slow), learn_tau=True, psi=4, init_gain=4, centred=True, context=3")
 
 
 def init_ctrnn(cell, gain: float) -> None:
@@ -290,6 +284,16 @@ def _check_ctrnn(settings: dict, hidden: int) -> dict:
     for name in ("learn_tau", "centred"):
         if not isinstance(out[name], bool):
             raise ValueError(f"{name}: expected True or False, got {out[name]!r}")
+    spread = out.get("tau_spread")
+    if spread is not None:
+        if not (isinstance(spread, (list, tuple)) and len(spread) == 2
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in spread)
+                and 1 <= spread[0] <= spread[1]):
+            raise ValueError(f"tau_spread: expected [low, high] control steps with 1 <= low <= high, got {spread!r}")
+        out["tau"], out["tau_spread"] = tau_spread(hidden, float(spread[0]), float(spread[1])), None
+    context = out.get("context", 0)
+    if not isinstance(context, int) or isinstance(context, bool) or context < 0:
+        raise ValueError(f"context: expected an int >= 0 (context units), got {context!r}")
     values = list(out["tau"]) if isinstance(out["tau"], (list, tuple)) else [out["tau"]]
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 1 for v in values):
         raise ValueError(f"tau: expected numbers >= 1 (control steps), got {out['tau']!r}")

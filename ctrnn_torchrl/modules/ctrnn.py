@@ -296,7 +296,8 @@ class CTRNNModule(TensorDictModuleBase):
     def gru_like(cls, input_size: int, hidden_size: int, **kwargs) -> "CTRNNModule":
         """A memory where a :class:`~torchrl.modules.GRUModule` would stand: the settings the agents use.
 
-        ``hidden_size`` leaky units, all fed back, no context units; ``tau=2``, ``psi=4``, features centred
+        ``hidden_size`` leaky units, all fed back, no context units (``context_size``: that many more, in the
+        state, not in the features); ``tau=2``, ``psi=4``, features centred
         (``(-0.5, 0.5)``, 0 after a reset, as a GRU's), weights drawn at unit slope
         (:func:`~ctrnn_torchrl.modules.cores.init_ctrnn` with gain 4) and the fused BPTT; ``kwargs``
         (``in_key``, ``out_key``, ``recurrent_state``, ``tau``, ...) change any of them. The paper's
@@ -310,8 +311,9 @@ class CTRNNModule(TensorDictModuleBase):
         from .cores import init_ctrnn
 
         gain = kwargs.pop("init_gain", 4.0)
+        context = kwargs.pop("context_size", 0)
         options = {"tau": 2.0, "psi": 4.0, "centred": True, "fused": True, "context_key": None, **kwargs}
-        module = cls(input_size, hidden_size, context_size=0, output_size=hidden_size,
+        module = cls(input_size, hidden_size, context_size=context, output_size=hidden_size,
                      feedback=range(hidden_size), **options)
         if gain:
             init_ctrnn(module.cell, gain)
