@@ -83,12 +83,21 @@ def test_observation_noise_is_seeded_and_resumes_from_its_state():
 def test_the_evaluation_of_a_noisy_task_sees_the_same_noise_each_time():
     from ctrnn_torchrl.analysis.evaluation import evaluate_policy
 
-    def zero(td):
+    seen = []
+
+    def watch(td):  # a policy that keeps what it sees
+        seen.append(td["observation"].clone())
         return td.set("action", torch.zeros(td.batch_size + (1,)))
 
-    a = evaluate_policy("Pendulum-v1", zero, hide=[2], noise=0.2, episodes=2)
-    b = evaluate_policy("Pendulum-v1", zero, hide=[2], noise=0.2, episodes=2)
-    assert a == b
+    a = evaluate_policy("Pendulum-v1", watch, hide=[2], noise=0.2, episodes=2)
+    noisy, seen[:] = list(seen), []
+    b = evaluate_policy("Pendulum-v1", watch, hide=[2], noise=0.2, episodes=2)
+    again, seen[:] = list(seen), []
+    evaluate_policy("Pendulum-v1", watch, hide=[2], episodes=2)
+    clean = list(seen)
+    assert a == b and all(torch.equal(x, y) for x, y in zip(noisy, again))  # the same noise each time
+    assert not torch.equal(noisy[0], clean[0])  # and noise it is: the evaluation sees what training saw
+    assert 0.05 < float((noisy[5] - clean[5]).std()) < 0.5
 
 
 def test_the_cfc_core_steps_as_it_runs_a_sequence():

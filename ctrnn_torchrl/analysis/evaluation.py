@@ -86,14 +86,19 @@ def evaluate_policy(task: str, policy: Callable, *, hide=(), primers=(), transfo
     ``gymnasium.make(task).reset(seed=EVAL_SEED + j)`` starts (a peer outside
     TorchRL can start there too); the swing-up starts from rest (``full_observation``:
     with the speed observed; ``radians``: in rad, centred; ``last_action``: the
-    previous action appended to the observation, on either task). Returns
-    :func:`evaluate_episodes`' dict.
+    previous action appended to the observation, on either task); a cue task's
+    cues are drawn from ``EVAL_SEED`` (its ``action`` discrete or box). ``noise``:
+    what is seen carries Gaussian noise of that std, seeded from ``EVAL_SEED``
+    (the same noise at every evaluation). Returns :func:`evaluate_episodes`' dict.
     """
+    extra = {"noise": noise, "noise_seed": EVAL_SEED} if noise else {}
+    if task in CUE_TASKS:
+        extra.update(action=action, seed=EVAL_SEED)
     env = make_task_env(task, episodes, hide=hide, full_observation=full_observation, radians=radians,
-                        last_action=last_action)
+                        last_action=last_action, **extra)
     for t in list(transforms) + list(primers):
         env.append_transform(t)
-    seeds = None if task == SWINGUP else {"seed": [EVAL_SEED + j for j in range(episodes)]}
+    seeds = None if library_task(task) else {"seed": [EVAL_SEED + j for j in range(episodes)]}
     out = evaluate_episodes(env, policy, episode_steps(task), swingup=task == SWINGUP, reset_kwargs=seeds)
     env.close()
     return out
