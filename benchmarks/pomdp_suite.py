@@ -21,7 +21,6 @@ It writes ``OUT/<task>/<core>/seed<N>/`` per run, ``OUT/<task>/reference/...``,
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import statistics
 import sys
 import time

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 from ._version import __version__
 
 if TYPE_CHECKING:  # what a type checker sees; at run time the same names come from __getattr__, when first used
-    from .modules import (
+    from .modules import (  # noqa: F401 - in __all__, through _MODULES_ALL
         ActorCriticHead, CTRNNCell, CTRNNModule, OUTanhNormalSample, QHead, TrialOUNoise, load_policy, make_core,
         register_core, save_agent_policy, save_policy, tanh_actor,
     )

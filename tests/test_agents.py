@@ -16,7 +16,7 @@ import pytest
 from tests.helpers import flags
 import torch
 
-from ctrnn_torchrl.agents import AgentRun, Task, plan
+from ctrnn_torchrl.agents import plan
 from ctrnn_torchrl.lifecycle import FolderLock
 from ctrnn_torchrl.recipes import RECIPES
 from ctrnn_torchrl.recipes.ppo_pomdp import PPOAgent
@@ -278,3 +278,24 @@ def test_the_td_lambda_advantage_is_torchrls_gae_on_the_papers_discount():
     next_v = torch.nn.functional.pad(v[:, 1:], (0, 0, 0, 1))
     adv, _ = generalized_advantage_estimate(1 - k, lmbda, v, next_v, (reward * k * mask).unsqueeze(-1), done, done)
     assert (ours - adv.squeeze(-1) * mask).abs().max() < 1e-6  # float32 rounding, the two orders of the sums
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
+@pytest.mark.parametrize("recipe, args", [("ppo_pomdp", PPO_PENDULUM), ("sac_pomdp", SAC_SWINGUP)])
+def test_on_cuda_the_networks_train_there_and_the_envs_stay_on_the_cpu(tmp_path, recipe, args):
+    import importlib
+
+    module = importlib.import_module(f"ctrnn_torchrl.recipes.{recipe}")
+    assert module.main([*args, "--device", "cuda", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "gru" / "seed0" / "metrics.json").read_text())["diverged"] is None
+
+
+def test_without_cuda_the_device_flag_says_so_in_one_line(tmp_path, capsys):
+    from ctrnn_torchrl.recipes.ppo_pomdp import main
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is here")
+    with pytest.raises(SystemExit) as exit_:
+        main([*PPO_PENDULUM, "--device", "cuda", "--out", str(tmp_path / "new")])
+    assert exit_.value.code == 2 and "CUDA is not available" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()

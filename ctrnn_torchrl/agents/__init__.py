@@ -7,6 +7,6 @@ is the command line of an agent, ``ctrnn-ppo`` and ``ctrnn-sac`` among them.
 """
 from .base import Agent, AgentConfig, Task, collector_devices, setting
 from .cli import main, plan
-from .run import DIVERGENCE_BOUND, AgentRun, Diverged
+from .run import DIVERGENCE_BOUND, AgentRun
 
-__all__ = ["Agent", "AgentConfig", "AgentRun", "DIVERGENCE_BOUND", "Diverged", "Task", "collector_devices", "main", "plan", "setting"]
+__all__ = ["Agent", "AgentConfig", "AgentRun", "DIVERGENCE_BOUND", "Task", "collector_devices", "main", "plan", "setting"]

@@ -55,7 +55,7 @@ from ..modules.cores import core_parameters, get_core
 from ..modules.policy import save_agent_policy
 from .base import Agent, AgentConfig, Task
 
-__all__ = ["AgentRun", "DIVERGENCE_BOUND", "RUN_FORMAT", "Diverged"]
+__all__ = ["AgentRun", "DIVERGENCE_BOUND", "RUN_FORMAT"]
 
 #: The ``"format"`` entry of an agent run's checkpoint.
 RUN_FORMAT = "ctrnn_torchrl.agent_run/1"
@@ -64,10 +64,6 @@ RUN_FORMAT = "ctrnn_torchrl.agent_run/1"
 DIVERGENCE_BOUND = 1e6
 #: What a finished run writes (``metrics.json`` last).
 OUTPUTS = ("policy.pt", "metrics.json")
-
-
-class Diverged(RuntimeError):
-    """A run whose loss or weights turned non-finite (or beyond :data:`DIVERGENCE_BOUND`): it stopped there."""
 
 
 def _jsonable(obj):
@@ -235,7 +231,7 @@ class AgentRun:
         if state is not None:
             self.say(f"{self.label}: resuming {self.out} at {rec['frames']} frames")
         start = time.perf_counter() - rec["wall_s"]
-        cfg, task = self.config, self.task
+        cfg = self.config
         batches = -(-cfg.frames // agent.frames_per_batch)
         eval_at = {max(1, round(batches * k / cfg.evals)) for k in range(1, cfg.evals + 1)}
         self._stop, last_save = None, time.perf_counter()
@@ -395,8 +391,9 @@ class AgentRun:
                                    "trials": metrics.get("kept_trial"), "task": task.name, "hide": list(task.hide),
                                    "seed": self.seed, "frames": frames_kept, "config": task.env_kwargs(),
                                    "memory_key": spec.get("memory_key")}}
-            if non_finite(policy["weights"]):
-                raise Diverged(f"{self.label}: the final policy's weights are not finite")
+            if non_finite(policy["weights"]):  # (the checks after each update make this all but impossible)
+                metrics["diverged"] = {"frames": frames, "cause": "the final policy's weights non-finite"}
+                policy = None
         elif task.swingup:
             metrics["first_balance_trials"] = (None if rec["first_balance"] is None
                                                else task.trial(rec["first_balance"]))

@@ -4,7 +4,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import torch
 from tensordict.nn import TensorDictSequential
 
 from .._io import save_atomically

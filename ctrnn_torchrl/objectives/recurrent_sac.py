@@ -13,6 +13,8 @@ the losses are those of the steps after them.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictParams
@@ -20,6 +22,9 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import SACLoss
 
 from ..data.slices import MASK_KEY
+
+if TYPE_CHECKING:
+    from torchrl.data import Bounded
 
 __all__ = ["RecurrentSACLoss", "sb3_target_entropy", "scan_core", "state_keys"]
 

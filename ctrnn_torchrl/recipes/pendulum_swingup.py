@@ -27,10 +27,8 @@ and the logs; ``summary.md`` over the learners.
 """
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
-from pathlib import Path
 
 import torch
 

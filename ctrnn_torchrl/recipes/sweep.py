@@ -20,10 +20,8 @@ every machine sees at the same path, and every machine needs this package and Ra
 """
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import sys
-from pathlib import Path
 
 from ..learners import CheckpointError, RunMismatch
 from ..learners.cli import (
