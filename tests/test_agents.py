@@ -59,13 +59,17 @@ def csv_rows(folder: Path) -> dict[str, list[str]]:
     return {p.stem: p.read_text().splitlines() for p in sorted((folder / "logs").rglob("*.csv"))}
 
 
-@pytest.mark.parametrize("script, args", [("ctrnn-ppo", PPO_SWINGUP), ("ctrnn-sac", SAC_SWINGUP)])
-def test_a_swingup_run_killed_and_resumed_ends_as_one_never_interrupted(tmp_path, script, args, capsys):
+@pytest.mark.parametrize("script, args, kill_after", [
+    ("ctrnn-ppo", PPO_SWINGUP, 2), ("ctrnn-sac", SAC_SWINGUP, 2),
+    # batches of half a trial, killed after the third: the checkpoint falls mid-trial, the pendulum's state in it
+    ("ctrnn-ppo", flags(PPO_SWINGUP, steps=60, seq_len=60, batch_size=60, frames=600), 3),
+], ids=["ppo", "sac", "ppo-mid-trial"])
+def test_a_swingup_run_killed_and_resumed_ends_as_one_never_interrupted(tmp_path, script, args, kill_after, capsys):
     from ctrnn_torchrl.recipes import run as recipe
 
     assert recipe(RECIPES[script], [*args, "--out", str(tmp_path / "whole")]) == 0
     killed = cli(script, *args, "--out", str(tmp_path / "cut"), "--checkpoint-every", "0",
-                 fault="kill-after-agent-save:2", check=False)
+                 fault=f"kill-after-agent-save:{kill_after}", check=False)
     assert killed.returncode == -signal.SIGKILL
     run = tmp_path / "cut" / "gru" / "seed0"
     assert (run / "checkpoint.pt").exists() and not (run / "metrics.json").exists()

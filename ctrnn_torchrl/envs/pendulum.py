@@ -317,6 +317,16 @@ class SwingUpPendulumEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         """Eq. 14 and the start state are deterministic: there is nothing to seed."""
 
+    def get_extra_state(self) -> dict:
+        """The pendulums' angle and speed (float64), in :meth:`state_dict`: a checkpointed env resumes mid-trial."""
+        return {"theta": torch.from_numpy(np.array(self._theta, dtype=np.float64)),
+                "theta_dot": torch.from_numpy(np.array(self._theta_dot, dtype=np.float64))}
+
+    def set_extra_state(self, state: dict) -> None:
+        if state:
+            self._theta = state["theta"].numpy().astype(np.float64).reshape(np.shape(self._theta))
+            self._theta_dot = state["theta_dot"].numpy().astype(np.float64).reshape(np.shape(self._theta_dot))
+
 
 def swingup_env_kwargs(config) -> dict:
     """The :func:`make_swingup_env` arguments that a learner's settings fix: the observation and the integrator.
