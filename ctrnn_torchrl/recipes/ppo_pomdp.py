@@ -37,6 +37,7 @@ from torchrl.modules import MLP, ValueOperator, set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from .._constants import TRIAL_STEPS
 from ..agents import Agent, AgentConfig, collector_devices, main as agent_main, setting
 from ..agents.cli import build_parser as agent_parser
 from ..envs.pomdp import SWINGUP, DiscountedReturnScaling, gSDEResample
@@ -92,7 +93,7 @@ TASK_DEFAULTS = {
                         clip_schedule="linear", activation="relu"),
     "MountainCarContinuous-v0": dict(steps=1024, seq_len=256, gamma=0.9999, lmbda=0.9, lr=7.77e-5, clip=0.1,
                                      ent_coef=0.00429, vf_coef=0.19, max_grad_norm=5.0, gsde=8, hidden=32),
-    SWINGUP: dict(num_envs=16, steps=120, batch_size=480, seq_len=120, gamma=0.98, lr=1e-3, gsde=4, norm_obs=False,
+    SWINGUP: dict(num_envs=16, steps=TRIAL_STEPS, batch_size=4 * TRIAL_STEPS, seq_len=TRIAL_STEPS, gamma=0.98, lr=1e-3, gsde=4, norm_obs=False,
                   activation="relu"),  # not in rl-zoo: Pendulum's settings on 16 whole 120-step trials per batch
 }
 #: Per task, the CTRNN's settings there (tuned on seeds apart from the reported ones: docs/ppo_pomdp.md).

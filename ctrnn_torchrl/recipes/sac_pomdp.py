@@ -37,6 +37,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
 from torchrl.objectives import SoftUpdate
 
+from .._constants import TRIAL_STEPS
 from ..agents import Agent, AgentConfig, collector_devices, main as agent_main, setting
 from ..agents.cli import build_parser as agent_parser
 from ..data import pad_slices
@@ -86,7 +87,7 @@ class SACConfig(AgentConfig):
 
 #: Per task; why each departure from sb3's SAC (rad, OU noise, keep, gamma 0.9): docs/sac_pomdp.md.
 TASK_DEFAULTS = {
-    SWINGUP: dict(frames_per_batch=120, init_random_frames=1200, buffer=200_000, evals=20, radians=True,
+    SWINGUP: dict(frames_per_batch=TRIAL_STEPS, init_random_frames=10 * TRIAL_STEPS, buffer=200_000, evals=20, radians=True,
                   explore_correlation=5.0, keep=True),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, buffer=200_000, gamma=0.9, evals=10),
 }
@@ -148,10 +149,8 @@ class SACAgent(Agent):
         sampler = SliceSampler(slice_len=config.slice_len, strict_length=False, **ends, **layout)
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer, device=device), sampler=sampler,
                                              batch_size=config.slices * config.slice_len)
-        self.frames_per_batch = config.frames_per_batch
-        batches = -(-config.frames // config.frames_per_batch)
-        self.collector = Collector(env, collect, frames_per_batch=config.frames_per_batch,
-                                   total_frames=batches * config.frames_per_batch,
+        self.frames_per_batch = fpb = config.frames_per_batch
+        self.collector = Collector(env, collect, frames_per_batch=fpb, total_frames=-(-config.frames // fpb) * fpb,
                                    init_random_frames=config.init_random_frames, **collector_devices(device))
         self.learning_starts = config.init_random_frames
         self.debt, self.updates = 0.0, 0
@@ -188,10 +187,8 @@ class SACAgent(Agent):
                 stats.append(self.step(self.sample()))
                 self.debt -= 1
                 self.updates += 1
-        if not stats:
-            return {}
-        return {**{key: torch.stack([s[key] for s in stats]).mean().item() for key in stats[0]},
-                "alpha": self.loss.log_alpha.exp().item()}
+        return {} if not stats else {**{key: torch.stack([s[key] for s in stats]).mean().item() for key in stats[0]},
+                                     "alpha": self.loss.log_alpha.exp().item()}
 
     def parameters(self):
         return self.trained
