@@ -39,6 +39,10 @@ SLOW_TESTS = {
 #: Docstring examples of what needs torchrl >= 0.15 (skipped on 0.14, where the code raises ImportError naming it).
 NEEDS_TORCHRL_015 = {"ctrnn_torchrl.envs.transforms.last_action_transforms"}
 
+#: Docstring examples of the optional extras' modules, by the package each needs (skipped where it is not
+#: installed, as in ``make test-oldest``, which installs the ``test`` extra only).
+NEEDS_PACKAGE = {"ctrnn_torchrl/analysis/aggregate.py": "rliable", "ctrnn_torchrl/modules/cfc.py": "ncps"}
+
 
 def pytest_configure(config):
     """``CTRNN_TORCHRL_REQUIRE_NATIVE=1``: no run without the native kernels (a failed build fails the suite)."""
@@ -47,10 +51,21 @@ def pytest_configure(config):
                                 "not build, or CTRNN_TORCHRL_NATIVE=0): the suite would test the torch paths only")
 
 
-def pytest_collection_modifyitems(items):
+def _missing(package: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(package) is None
+
+
+def pytest_collection_modifyitems(config, items):
     from ctrnn_torchrl.envs.transforms import LastAction
 
+    root = config.rootpath
     for item in items:
+        relative = item.path.relative_to(root).as_posix() if item.path.is_relative_to(root) else ""
+        needed = NEEDS_PACKAGE.get(relative)
+        if needed is not None and _missing(needed):
+            item.add_marker(pytest.mark.skip(reason=f"needs {needed} (an optional extra)"))
         name = item.path.name
         if name in SLOW_FILES or getattr(item, "originalname", item.name) in SLOW_TESTS.get(name, ()):
             item.add_marker(pytest.mark.slow)
