@@ -143,6 +143,14 @@ def test_a_fresh_run_over_old_logs_starts_them_anew(tmp_path):
     assert steps == ["2", "4"]
 
 
+@pytest.fixture(scope="module")
+def finished_two_seeds(tmp_path_factory) -> Path:
+    """One finished run of seeds 0-1 over 4 trials, made once for the tests that copy it."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    run(out, "--seeds", "0-1", "--max-trials", "4", *QUICK)
+    return out
+
+
 @pytest.mark.parametrize("changed", [
     ["--set", "epochs=2", "train_trials=3", "trials_per_update=2", "phi=20"],
     ["--set", "epochs=1", "train_trials=3", "trials_per_update=2"],
@@ -152,13 +160,20 @@ def test_a_fresh_run_over_old_logs_starts_them_anew(tmp_path):
     ["--set", "epochs=2", "train_trials=3", "trials_per_update=2", "--full-observation"],
     ["--set", "epochs=2", "train_trials=3", "trials_per_update=2", "--preset", "paper"],
 ])
-def test_resuming_with_other_settings_is_refused_before_anything_changes(tmp_path, changed):
+def test_resuming_with_other_settings_is_refused_before_anything_changes(tmp_path, capsys, finished_two_seeds, changed):
     out = tmp_path / "run"
-    run(out, "--seeds", "0-1", "--max-trials", "4", *QUICK)
+    shutil.copytree(finished_two_seeds, out)  # a copied run folder is the same run (a test below)
     before = snapshot(out)
-    proc = run(out, "--seeds", "0-1", "--max-trials", "8", "--no-gif", "--no-figures", *changed, check=False)
-    assert proc.returncode == 2
-    message = proc.stderr.strip().splitlines()[-1]
+    threads = torch.get_num_threads()
+    try:  # in this process: the refusal comes before any training, so no subprocess's imports are needed
+        code = recipe.main(["--out", str(out), "--seeds", "0-1", "--max-trials", "8", "--no-gif", "--no-figures",
+                            *changed])
+    except SystemExit as exit_:
+        code = exit_.code
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 2
+    message = capsys.readouterr().err.strip().splitlines()[-1]
     assert "checkpoint" in message and "command" in message and "--out" in message
     assert snapshot(out) == before
 
