@@ -158,3 +158,18 @@ def test_the_ctrnns_levers_are_core_settings():
     for bad in (["tau_spread=[10,2]"], ["context=-1"], ["tau_spread=[0.5,4]"]):
         with pytest.raises(ValueError):
             parse_core_settings("ctrnn", bad, 8)
+
+
+def test_a_random_policys_returns_are_the_same_in_every_process_and_leave_torchs_generator_alone():
+    from ctrnn_torchrl.agents import Task
+
+    task = Task("cue10")
+    torch.manual_seed(123)
+    first = task.random_returns(20)
+    after = torch.rand(1)
+    torch.manual_seed(7)  # another state of the caller's generator: the same returns
+    assert task.random_returns(20) == first
+    torch.manual_seed(123)
+    task.random_returns(20)
+    assert torch.equal(torch.rand(1), after)
+    assert len(set(first)) == 2  # right and wrong answers both drawn: the actions are random

@@ -95,14 +95,20 @@ class Task:
         return robust_balance(policy, primers=primers, transforms=transforms, **self.env_kwargs())
 
     def random_returns(self, episodes: int) -> list[float]:
-        """The evaluation protocol's returns of uniformly random actions: a score's zero (the suite's)."""
-        from ..analysis.evaluation import evaluate_policy
+        """The evaluation protocol's returns of uniformly random actions: a score's zero (the suite's).
+
+        The same in every process: the actions are drawn with torch's generator seeded from ``EVAL_SEED``
+        (and the caller's generator left as it was).
+        """
+        from ..analysis.evaluation import EVAL_SEED, evaluate_policy
 
         env = self.make_env(1, 0)
         spec = env.action_spec_unbatched
         env.close()
-        return evaluate_policy(self.name, lambda td: td.set("action", spec.rand(td.batch_size)), hide=list(self.hide),
-                               episodes=episodes, **self.env_kwargs())["returns"]
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(EVAL_SEED)
+            return evaluate_policy(self.name, lambda td: td.set("action", spec.rand(td.batch_size)),
+                                   hide=list(self.hide), episodes=episodes, **self.env_kwargs())["returns"]
 
     def trial(self, frames: int) -> int:
         """The swing-up's trials in ``frames`` steps."""
