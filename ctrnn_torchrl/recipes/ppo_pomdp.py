@@ -93,8 +93,8 @@ TASK_DEFAULTS = {
                         clip_schedule="linear", activation="relu"),
     "MountainCarContinuous-v0": dict(steps=1024, seq_len=256, gamma=0.9999, lmbda=0.9, lr=7.77e-5, clip=0.1,
                                      ent_coef=0.00429, vf_coef=0.19, max_grad_norm=5.0, gsde=8, hidden=32),
-    SWINGUP: dict(num_envs=16, steps=TRIAL_STEPS, batch_size=4 * TRIAL_STEPS, seq_len=TRIAL_STEPS, gamma=0.98, lr=1e-3, gsde=4, norm_obs=False,
-                  activation="relu"),  # not in rl-zoo: Pendulum's settings on 16 whole 120-step trials per batch
+    SWINGUP: dict(num_envs=16, steps=TRIAL_STEPS, batch_size=4 * TRIAL_STEPS, seq_len=TRIAL_STEPS, gamma=0.98, lr=1e-3,
+                  gsde=4, norm_obs=False, activation="relu"),  # not in rl-zoo: Pendulum's settings on 16 whole 120-step trials per batch
 }
 #: Per task, the CTRNN's settings there (tuned on seeds apart from the reported ones: docs/ppo_pomdp.md).
 CORE_DEFAULTS = {

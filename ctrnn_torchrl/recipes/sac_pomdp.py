@@ -87,8 +87,8 @@ class SACConfig(AgentConfig):
 
 #: Per task; why each departure from sb3's SAC (rad, OU noise, keep, gamma 0.9): docs/sac_pomdp.md.
 TASK_DEFAULTS = {
-    SWINGUP: dict(frames_per_batch=TRIAL_STEPS, init_random_frames=10 * TRIAL_STEPS, buffer=200_000, evals=20, radians=True,
-                  explore_correlation=5.0, keep=True),
+    SWINGUP: dict(frames_per_batch=TRIAL_STEPS, init_random_frames=10 * TRIAL_STEPS, buffer=200_000, evals=20,
+                  radians=True, explore_correlation=5.0, keep=True),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, buffer=200_000, gamma=0.9, evals=10),
 }
 #: Per task, the CTRNN's settings there: centred, psi 8 (tuned on seeds apart from the reported ones).
