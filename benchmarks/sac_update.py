@@ -9,10 +9,18 @@ first configuration, measured in the same run::
 
     python benchmarks/sac_update.py                       # ctrnn, gru, lstm, mlp at the recipe's 256-unit heads
     python benchmarks/sac_update.py --configs ctrnn:256 ctrnn:128 ctrnn:64 --utd 1 0.5
+
+A ``--config NAME FLAGS`` is any ``ctrnn-sac`` command line (quoted; its own
+``--utd`` and ``--num-envs`` count): its row adds the steps per second at its own
+update-to-data ratio, so a chosen setting is priced beside today's in one run::
+
+    python benchmarks/sac_update.py --config today "--core ctrnn" \
+        --config fast "--core ctrnn --head 64 --num-envs 4 --frames-per-batch 480 --utd 0.25"
 """
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -27,10 +35,12 @@ from ctrnn_torchrl.agents import plan  # noqa: E402
 from ctrnn_torchrl.recipes import sac_pomdp as sac  # noqa: E402
 
 
-def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
-    """Milliseconds per update (sampling included) and per collected step of one configuration."""
-    argv = ["--env", "swingup", "--core", kind, "--head", str(head)] + (["--full-observation"] if kind == "mlp" else []) + extra
-    p = plan(sac.SACAgent, [*argv, "--out", "/tmp/ctrnn-torchrl-never"])
+def measure(argv: list[str], updates: int) -> dict:
+    """Milliseconds per update (sampling included) and per collected step of one ``ctrnn-sac`` command line."""
+    p = plan(sac.SACAgent, ["--env", "swingup", *argv, "--out", "/tmp/ctrnn-torchrl-never"])
+    if len(p.cores) != 1:
+        raise SystemExit(f"a configuration names one core, not {p.cores}: {' '.join(argv)}")
+    kind = p.cores[0]
     torch.manual_seed(0)
     agent = sac.SACAgent(p.config, p.task, kind, p.settings[kind], p.units[kind], 0, torch.device("cpu"))
     buffer = agent.buffer
@@ -49,7 +59,7 @@ def measure(kind: str, head: int, updates: int, extra: list[str]) -> dict:
     t0 = time.perf_counter()
     for _ in range(updates):
         agent.step(agent.sample())
-    return {"update_ms": 1e3 * (time.perf_counter() - t0) / updates, "collect_ms": collect_ms}
+    return {"update_ms": 1e3 * (time.perf_counter() - t0) / updates, "collect_ms": collect_ms, "utd": p.config.utd}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,20 +68,24 @@ def main(argv: list[str] | None = None) -> int:
                    help="CORE:HEAD_UNITS each (default: the four kinds at the recipe's 256)")
     p.add_argument("--updates", type=int, default=30, help="timed updates per configuration (default 30)")
     p.add_argument("--utd", type=float, nargs="+", default=[1.0], help="updates per step to price (default 1)")
+    p.add_argument("--config", nargs=2, action="append", default=[], metavar=("NAME", "FLAGS"),
+                   help="a named ctrnn-sac command line, quoted (repeatable; replaces --configs)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ctrnn-sac flags, e.g. --slices 2 --slice-len 120")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    rows = []
-    for config in args.configs:
-        kind, _, head = config.partition(":")
-        rows.append((config, measure(kind, int(head or 256), args.updates, args.extra)))
+    configs = args.config or [
+        (c, ["--core", c.partition(":")[0], "--head", c.partition(":")[2] or "256"]
+         + (["--full-observation"] if c.partition(":")[0] == "mlp" else [])) for c in args.configs]
+    rows = [(name, measure([*(shlex.split(flags) if isinstance(flags, str) else flags), *args.extra], args.updates))
+            for name, flags in configs]
     base = rows[0][1]["update_ms"]
-    print("| config | update ms | collect ms/step | " + " | ".join(f"steps/s at utd {u:g}" for u in args.utd)
-          + f" | update time / {rows[0][0]}'s |")
-    print("|---|---|---|" + "---|" * len(args.utd) + "---|")
-    for config, m in rows:
-        rates = " | ".join(f"{1e3 / (u * m['update_ms'] + m['collect_ms']):.0f}" for u in args.utd)
-        print(f"| {config} | {m['update_ms']:.1f} | {m['collect_ms']:.2f} | {rates} | {m['update_ms'] / base:.2f} |")
+    print("| config | update ms | collect ms/step | steps/s at its utd | "
+          + " | ".join(f"at utd {u:g}" for u in args.utd) + f" | update time / {rows[0][0]}'s |")
+    print("|---|---|---|---|" + "---|" * len(args.utd) + "---|")
+    for name, m in rows:
+        rate = lambda u: f"{1e3 / (u * m['update_ms'] + m['collect_ms']):.0f}"  # noqa: E731
+        print(f"| {name} | {m['update_ms']:.1f} | {m['collect_ms']:.2f} | {rate(m['utd'])} ({m['utd']:g}) | "
+              + " | ".join(rate(u) for u in args.utd) + f" | {m['update_ms'] / base:.2f} |")
     return 0
 
 

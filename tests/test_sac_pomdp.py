@@ -333,6 +333,14 @@ def test_the_update_benchmark_prices_each_configuration(capsys):
                        "--extra", "--hidden", "8", "--slices", "2", "--slice-len", "12", "--burn-in", "3"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ctrnn:16") or line.startswith("| mlp:16")]
     assert len(rows) == 2 and rows[0].endswith("| 1.00 |")
+    # a named command line: its own utd and envs priced; a second core in one configuration refused
+    small = "--hidden 8 --head 16 --slices 2 --slice-len 12 --burn-in 3"
+    assert bench.main(["--config", "today", f"--core ctrnn {small}", "--config", "fast",
+                       f"--core ctrnn {small} --num-envs 2 --frames-per-batch 240 --utd 0.25", "--updates", "1"]) == 0
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| fast")]
+    assert len(rows) == 1 and rows[0][3].endswith("(0.25)")
+    with pytest.raises(SystemExit, match="one core"):
+        bench.main(["--config", "two", f"--core ctrnn gru {small}", "--updates", "1"])
 
 
 def test_the_cores_can_read_the_last_action_and_the_policy_file_keeps_it(tmp_path):
