@@ -12,17 +12,26 @@ stratified-bootstrap interval and performance profiles (rliable: the extra
 
     python benchmarks/pomdp_suite.py --quick --out runs/suite_quick        # a subset, minutes
     python benchmarks/pomdp_suite.py --seeds 0-4 --out runs/suite          # every task, 5 seeds
-    python benchmarks/pomdp_suite.py --report runs/suite                    # the table and figures again
+    python benchmarks/pomdp_suite.py --seeds 0-4 --jobs 2 --out runs/suite  # two cells at once (two cores)
+    python benchmarks/pomdp_suite.py --report --out runs/suite              # the table and figures again
 
-It writes ``OUT/<task>/<core>/seed<N>/`` per run, ``OUT/<task>/reference/...``,
-``OUT/suite.json`` (every score), ``OUT/suite.md`` (the tables), and
-``OUT/profiles.png``, ``OUT/tasks.png``.
+Each cell (a task and a core, its seeds one after another) is a ``ctrnn-ppo``
+process of its own, ``--jobs`` of them at once, its lines prefixed with the
+cell. One suite at a time runs in ``OUT`` (``OUT/suite.lock``); a Ctrl-C or
+SIGTERM reaches each running cell once: every run under way checkpoints, and
+the same command goes on from there. It writes ``OUT/<task>/<core>/seed<N>/``
+per run, ``OUT/<task>/reference/...``, ``OUT/suite.json`` (every score),
+``OUT/suite.md`` (the tables), and ``OUT/profiles.png``, ``OUT/tasks.png``.
 """
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import statistics
+import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,7 +41,7 @@ import torch  # noqa: E402
 
 from ctrnn_torchrl.agents import plan  # noqa: E402
 from ctrnn_torchrl.analysis.aggregate import aggregate, normalise, plot_profiles, plot_task_bars  # noqa: E402
-from ctrnn_torchrl.lifecycle import read_json, write_json  # noqa: E402
+from ctrnn_torchrl.lifecycle import FolderInUse, FolderLock, catch_stop_signals, read_json, write_json  # noqa: E402
 from ctrnn_torchrl.lifecycle.cli import parse_seeds  # noqa: E402
 from ctrnn_torchrl.modules.cores import core_names, core_parameters, get_core, make_core, units_for_budget  # noqa: E402
 from ctrnn_torchrl.recipes.ppo_pomdp import PPOAgent  # noqa: E402
@@ -82,13 +91,63 @@ def units(core: str, task_flags: list[str], budget_units: int) -> int:
     return units_for_budget(core, size, target)  # (a core's parameters do not depend on its settings' values)
 
 
-def run_cell(folder: Path, flags: list[str], core: str, seeds: list[int], frames: int, hidden: int,
-             extra: list[str]) -> list[dict]:
-    """Every seed of one core on one task, in ``folder/<core>/seed<N>`` (resumed where a run stopped); their metrics."""
-    argv = [*flags, "--core", core, "--seeds", ",".join(map(str, seeds)), "--frames", str(frames), "--hidden",
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cell_argv(folder: Path, flags: list[str], core: str, seeds: list[int], frames: int, hidden: int,
+              extra: list[str]) -> list[str]:
+    """The ``ctrnn-ppo`` flags of one cell: every seed of one core on one task, in ``folder/<core>/seed<N>``."""
+    return [*flags, "--core", core, "--seeds", ",".join(map(str, seeds)), "--frames", str(frames), "--hidden",
             str(hidden), "--out", str(folder), "--no-progress", *extra]
-    p = plan(PPOAgent, argv)
-    return [run.execute() for run in p.runs()]
+
+
+class Cells:
+    """Runs cells as ``ctrnn-ppo`` processes, ``jobs`` at once; a stop signal is passed on to each once."""
+
+    def __init__(self, jobs: int) -> None:
+        self.jobs, self.running, self.stopped, self.failed = jobs, {}, None, None
+
+    def start(self, name: str, argv: list[str], done) -> None:
+        """Starts a cell (waiting for a free slot first); ``done()`` is called in this thread once it ends well."""
+        while len(self.running) >= self.jobs:
+            self._reap()
+        if self.stopped is not None or self.failed is not None:
+            return
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+        proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppo_pomdp.py"), *argv], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                start_new_session=True)  # a Ctrl-C at the terminal reaches it once, from here
+        reader = threading.Thread(target=self._relay, args=(name, proc.stdout), daemon=True)
+        reader.start()
+        self.running[proc] = (name, done, reader)
+        if self.stopped is not None:  # a signal between the start and this line
+            proc.send_signal(self.stopped)
+
+    def wait(self) -> None:
+        while self.running:
+            self._reap()
+
+    def stop(self, signum: int) -> None:
+        self.stopped = signum
+        for proc in self.running:
+            proc.send_signal(signum)
+
+    @staticmethod
+    def _relay(name: str, stream) -> None:
+        for line in stream:
+            print(f"[{name}] {line}", end="", flush=True)
+
+    def _reap(self) -> None:
+        time.sleep(0.2)
+        for proc in [p for p in self.running if p.poll() is not None]:
+            name, done, reader = self.running.pop(proc)
+            reader.join()
+            if proc.returncode == 0:
+                done()
+            elif self.stopped is None and self.failed is None:
+                self.failed = (name, proc.returncode)
+                for other in self.running:  # one refused or failed cell ends the suite: the others checkpoint
+                    other.send_signal(signal.SIGTERM)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,47 +161,97 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help=f"the subset {QUICK}")
     p.add_argument("--report", action="store_true", help="only the table and figures of what OUT holds")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--jobs", type=int, default=1, help="cells run at once, one process each (default 1)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ctrnn-ppo flags for every run")
     args = p.parse_args(argv)
     if args.quick:
         args.tasks, args.seeds, args.frames = QUICK["tasks"], QUICK["seeds"], QUICK["frames"]
+    if args.jobs < 1:
+        p.error(f"--jobs: {args.jobs} must be at least 1")
     seeds = parse_seeds(args.seeds)
     torch.set_num_threads(1)
     out = args.out
+    lock = FolderLock(out, "suite.lock")
+    try:
+        lock.acquire()
+    except FolderInUse as err:
+        print(f"pomdp_suite: error: {err}", file=sys.stderr)
+        return 2
+    try:
+        return _suite(args, seeds, out)
+    except KeyboardInterrupt:  # a second Ctrl-C: out now; each cell still checkpoints on its first
+        print("pomdp_suite: interrupted at once: the cells under way checkpoint and stop", file=sys.stderr)
+        return 128 + signal.SIGINT
+    finally:
+        lock.release()
+
+
+def _suite(args, seeds: list[int], out: Path) -> int:
     table = out / "suite.json"
     record = read_json(table, what="suite record") if table.exists() else {"runs": {}, "random": {}}
     t0 = time.perf_counter()
-    for task in args.tasks:
+    todo = []  # every cell, its flags checked before any starts (a bad --extra: one argparse line, exit 2)
+    for task in args.tasks if not args.report else []:
         flags = TASKS[task]
-        if task not in record["random"] and not args.report:
+        if task not in record["random"]:
             task_plan = plan(PPOAgent, [*flags, "--out", "/tmp/ctrnn-torchrl-never"])
             record["random"][task] = statistics.fmean(task_plan.task.random_returns(task_plan.config.eval_episodes))
-        cells = [("reference", reference_flags(flags), "mlp")] + [(c, flags, c) for c in args.cores]
-        for label, cell_flags, core in cells:
-            if args.report:
-                continue
+            write_json(table, record, what="suite record")
+        for label, cell_flags, core in [("reference", reference_flags(flags), "mlp")] + [(c, flags, c)
+                                                                                         for c in args.cores]:
             hidden = units(core, flags, args.units)
             folder = out / task / "reference" if label == "reference" else out / task
-            for m in run_cell(folder, cell_flags, core, seeds, args.frames, hidden, args.extra):
-                record["runs"][f"{task}/{label}/{m['seed']}"] = {
-                    "task": task, "core": label, "seed": m["seed"], "units": hidden, "frames": m["frames"],
-                    "return": m["final_eval_return"], "diverged": m["diverged"], "s_per_1k_steps": m["s_per_1k_steps"],
-                    "core_parameters": m["core_parameters"]}
-                write_json(table, record, what="suite record")
+            argv = cell_argv(folder, cell_flags, core, seeds, args.frames, hidden, args.extra)
+            plan(PPOAgent, argv)
+            todo.append((task, label, core, folder, hidden, argv))
+
+    def recorder(task: str, label: str, core: str, folder: Path, hidden: int):
+        def done() -> None:
+            for seed in seeds:
+                m = read_json(folder / core / f"seed{seed}" / "metrics.json", what="metrics")
+                record["runs"][f"{task}/{label}/{seed}"] = {
+                    "task": task, "core": label, "seed": seed, "units": hidden, "frames": m["frames"],
+                    "return": m["final_eval_return"], "diverged": m["diverged"],
+                    "s_per_1k_steps": m["s_per_1k_steps"], "core_parameters": m["core_parameters"]}
+            write_json(table, record, what="suite record")
             print(f"{task}: {label} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+        return done
+
+    cells = Cells(args.jobs)
+    restore = catch_stop_signals(cells.stop)
+    try:
+        for task, label, core, folder, hidden, argv in todo:
+            cells.start(f"{task}/{label}", argv, recorder(task, label, core, folder, hidden))
+        cells.wait()
+    finally:
+        restore()
+    if cells.stopped is not None:
+        print(f"pomdp_suite: stopped (signal {cells.stopped}): every run under way checkpointed; the same command "
+              f"goes on", file=sys.stderr)
+        return 128 + cells.stopped
+    if cells.failed is not None:
+        name, code = cells.failed
+        print(f"pomdp_suite: error: the cell {name} ended with exit status {code} (its lines above say why)",
+              file=sys.stderr)
+        return code if code > 0 else 1
     print(report(out, record, args.tasks, args.cores, args.reps))
     return 0
 
 
-def scores_of(record: dict, tasks: list[str], cores: list[str]) -> tuple[dict, dict]:
-    """``({core: [runs, tasks]}, {task: {core: [scores]}})``: the normalised scores (runs: the seeds all have)."""
+def scores_of(record: dict, tasks: list[str], cores: list[str]) -> tuple[dict, dict, dict]:
+    """``({core: [runs, tasks]}, {task: {core: [scores]}}, {task: (reference, random)})``: the normalised scores
+    (runs: the seeds all have), and the tasks left unscored, their reference at or below the random policy."""
     per_task: dict = {}
+    unscored: dict = {}
     for task in tasks:
         runs = [r for r in record["runs"].values() if r["task"] == task]
         ref = [r["return"] for r in runs if r["core"] == "reference" and r["return"] is not None]
         if not ref or task not in record["random"]:
             continue
         reference, random = statistics.fmean(ref), record["random"][task]
+        if reference <= random:  # no scale to score on: said in the report, the task left out
+            unscored[task] = (reference, random)
+            continue
         per_task[task] = {c: normalise([r["return"] if r["return"] is not None else random for r in runs
                                         if r["core"] == c], random, reference).tolist() for c in cores}
     import numpy as np
@@ -150,12 +259,12 @@ def scores_of(record: dict, tasks: list[str], cores: list[str]) -> tuple[dict, d
     shared = [t for t in per_task if all(per_task[t][c] for c in cores)]
     n = min((len(per_task[t][c]) for t in shared for c in cores), default=0)
     matrix = {c: np.array([[per_task[t][c][i] for t in shared] for i in range(n)]) for c in cores}
-    return matrix, per_task
+    return matrix, per_task, unscored
 
 
 def report(out: Path, record: dict, tasks: list[str], cores: list[str], reps: int) -> str:
     """``OUT/suite.md`` and the figures; returns the table."""
-    matrix, per_task = scores_of(record, tasks, cores)
+    matrix, per_task, unscored = scores_of(record, tasks, cores)
     lines = ["# PPO with each core on the POMDP suite", "",
              "Normalised final noise-free return (0: uniformly random actions, 1: the MLP on the full, noise-free "
              "observation, same frames and seeds); mean over seeds (min-max).", "",
@@ -164,6 +273,11 @@ def report(out: Path, record: dict, tasks: list[str], cores: list[str], reps: in
         cells = [f"{statistics.fmean(v):.2f} ({min(v):.2f}-{max(v):.2f})" if v else "-" for v in
                  (by_core[c] for c in cores)]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    for task, (reference, random) in unscored.items():
+        lines.append(f"| {task} | " + " | ".join("-" for _ in cores) + " |")
+    if unscored:
+        lines += ["", "Not scored (the reference at or below the random policy: no scale): " + ", ".join(
+            f"{task} (reference {ref:.3g}, random {rnd:.3g})" for task, (ref, rnd) in unscored.items()) + "."]
     if matrix and next(iter(matrix.values())).size:
         agg = aggregate(matrix, reps=reps)
         lines += ["", f"Over {next(iter(matrix.values())).shape[1]} tasks x {next(iter(matrix.values())).shape[0]} "

@@ -2,6 +2,8 @@
 flattened observations, the CfC core, and the aggregation on a hand-made score table."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -173,3 +175,33 @@ def test_a_random_policys_returns_are_the_same_in_every_process_and_leave_torchs
     task.random_returns(20)
     assert torch.equal(torch.rand(1), after)
     assert len(set(first)) == 2  # right and wrong answers both drawn: the actions are random
+
+
+def test_the_suite_runs_its_cells_as_processes_at_once_and_one_suite_a_folder(tmp_path, capsys):
+    """Two cells at once, their records merged; a changed setting refused by the cells; a second suite refused."""
+    pytest.importorskip("rliable")
+    import sys
+    from pathlib import Path
+
+    from ctrnn_torchrl.lifecycle import FolderLock
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import pomdp_suite
+    finally:
+        sys.path.pop(0)
+    tiny = ["--num-envs", "2", "--steps", "100", "--batch-size", "100", "--seq-len", "50", "--epochs", "1",
+            "--evals", "1", "--eval-episodes", "2", "--head", "8"]
+    argv = ["--tasks", "cue10", "--cores", "ctrnn", "mlp", "--seeds", "0", "--frames", "200", "--units", "4",
+            "--reps", "20", "--jobs", "2", "--out", str(tmp_path)]
+    assert pomdp_suite.main([*argv, "--extra", *tiny]) == 0
+    record = json.loads((tmp_path / "suite.json").read_text())
+    assert sorted(record["runs"]) == ["cue10/ctrnn/0", "cue10/mlp/0", "cue10/reference/0"]
+    assert all(r["frames"] == 200 for r in record["runs"].values())
+    out = capsys.readouterr().out
+    assert "[cue10/ctrnn]" in out and "| cue10 |" in (tmp_path / "suite.md").read_text()
+    # the same suite with another setting: the cells refuse to mix it into their runs
+    assert pomdp_suite.main([*argv, "--extra", *tiny[:-1], "16"]) == 2
+    with FolderLock(tmp_path, "suite.lock"):
+        assert pomdp_suite.main([*argv, "--extra", *tiny]) == 2
+    assert "in use by another process" in capsys.readouterr().err
