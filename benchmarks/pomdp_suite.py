@@ -287,7 +287,8 @@ def report(out: Path, record: dict, tasks: list[str], cores: list[str], reps: in
             lines.append(f"| {core} | {a['iqm']:.3f} | [{a['low']:.3f}, {a['high']:.3f}] | {a['median']:.3f} | "
                          f"{a['mean']:.3f} |")
         plot_profiles(matrix, out / "profiles.png", reps=reps)
-    plot_task_bars(per_task, out / "tasks.png")
+    if per_task:
+        plot_task_bars(per_task, out / "tasks.png")
     speed = {}
     for r in record["runs"].values():
         speed.setdefault(r["task"], {}).setdefault(r["core"], []).append(r["s_per_1k_steps"])
