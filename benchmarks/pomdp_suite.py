@@ -61,10 +61,14 @@ TASKS = {
     "blackjack": ["--env-id", "Blackjack-v1"],                     # Tuple(Discrete...), flattened
     "swingup": ["--env", "swingup"],                               # the paper's task, the angle alone
 }
-#: The quick subset: a velocity task, a noisy one, a long-memory one.
-QUICK = {"tasks": ["cartpole", "pendulum-noisy", "cue10"], "seeds": "0-1", "frames": 30_000}
+#: The quick subset: a velocity task, a noisy one, a long-memory one; the four built-in cores (not ncps' CfC, whose
+#: cell runs step by step in Python at 3-10x the others' time), two cells at once where two cores are.
+QUICK = {"tasks": ["cartpole", "pendulum-noisy", "cue10"], "seeds": "0-1", "frames": 30_000,
+         "cores": ["ctrnn", "gru", "lstm", "mlp"], "jobs": min(2, os.cpu_count() or 1)}
 #: The cores, in the table's order.
 CORES = ("ctrnn", "gru", "lstm", "cfc", "mlp")
+#: Without --quick: every task, every core installed, 5 seeds, each task's budget of 100k frames, one cell at a time.
+DEFAULTS = {"tasks": list(TASKS), "cores": None, "seeds": "0-4", "frames": 100_000, "jobs": 1}
 
 
 def reference_flags(flags: list[str]) -> list[str]:
@@ -150,24 +154,33 @@ class Cells:
                     other.send_signal(signal.SIGTERM)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The suite's flags, ``--quick``'s subset (or the defaults) filling in whatever is not given."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/suite"))
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    p.add_argument("--cores", nargs="+", default=[c for c in CORES if c in core_names()])
-    p.add_argument("--seeds", default="0-4", help="e.g. 0-4 (tuning seeds and fresh ones apart: pick them here)")
-    p.add_argument("--frames", type=int, default=100_000)
+    p.add_argument("--tasks", nargs="+", choices=list(TASKS), help="default: every task")
+    p.add_argument("--cores", nargs="+", help="default: every core installed (ctrnn gru lstm cfc mlp)")
+    p.add_argument("--seeds", help="default 0-4 (tuning seeds and fresh ones apart: pick them here)")
+    p.add_argument("--frames", type=int, help="per run (default 100000)")
     p.add_argument("--units", type=int, default=64, help="the budget: a GRU's parameters at this many units")
-    p.add_argument("--quick", action="store_true", help=f"the subset {QUICK}")
+    p.add_argument("--quick", action="store_true", help=f"the subset {QUICK} (a flag given as well wins)")
     p.add_argument("--report", action="store_true", help="only the table and figures of what OUT holds")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
-    p.add_argument("--jobs", type=int, default=1, help="cells run at once, one process each (default 1)")
+    p.add_argument("--jobs", type=int, help="cells run at once, one process each (default 1; --quick: 2)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ctrnn-ppo flags for every run")
     args = p.parse_args(argv)
-    if args.quick:
-        args.tasks, args.seeds, args.frames = QUICK["tasks"], QUICK["seeds"], QUICK["frames"]
+    for name, value in (QUICK if args.quick else DEFAULTS).items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if args.cores is None:
+        args.cores = [c for c in CORES if c in core_names()]
     if args.jobs < 1:
         p.error(f"--jobs: {args.jobs} must be at least 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     seeds = parse_seeds(args.seeds)
     torch.set_num_threads(1)
     out = args.out
@@ -234,6 +247,9 @@ def _suite(args, seeds: list[int], out: Path) -> int:
         print(f"pomdp_suite: error: the cell {name} ended with exit status {code} (its lines above say why)",
               file=sys.stderr)
         return code if code > 0 else 1
+    if todo:
+        print(f"pomdp_suite: {len(todo)} cells of {len(seeds)} seeds in {time.perf_counter() - t0:.0f} s of wall, "
+              f"{args.jobs} at a time", file=sys.stderr, flush=True)
     print(report(out, record, args.tasks, args.cores, args.reps))
     return 0
 

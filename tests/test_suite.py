@@ -3,6 +3,7 @@ flattened observations, the CfC core, and the aggregation on a hand-made score t
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -205,3 +206,24 @@ def test_the_suite_runs_its_cells_as_processes_at_once_and_one_suite_a_folder(tm
     with FolderLock(tmp_path, "suite.lock"):
         assert pomdp_suite.main([*argv, "--extra", *tiny]) == 2
     assert "in use by another process" in capsys.readouterr().err
+
+
+def test_quick_fills_in_what_is_not_given_and_a_given_flag_wins():
+    """``--quick``: its tasks, seeds, frames, the four built-in cores and two cells at once; any flag given wins."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import pomdp_suite
+    finally:
+        sys.path.pop(0)
+    quick = pomdp_suite.parse_args(["--quick"])
+    assert (quick.tasks, quick.seeds, quick.frames) == (["cartpole", "pendulum-noisy", "cue10"], "0-1", 30_000)
+    assert quick.cores == ["ctrnn", "gru", "lstm", "mlp"] and quick.jobs == min(2, os.cpu_count() or 1)
+    mine = pomdp_suite.parse_args(["--quick", "--cores", "ctrnn", "--frames", "1000", "--jobs", "1"])
+    assert (mine.cores, mine.frames, mine.jobs, mine.tasks) == (["ctrnn"], 1000, 1, quick.tasks)
+    full = pomdp_suite.parse_args([])
+    assert (full.tasks, full.seeds, full.frames, full.jobs) == (list(pomdp_suite.TASKS), "0-4", 100_000, 1)
+    with pytest.raises(SystemExit):
+        pomdp_suite.parse_args(["--jobs", "0"])
