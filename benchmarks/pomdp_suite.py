@@ -294,6 +294,10 @@ def report(out: Path, record: dict, tasks: list[str], cores: list[str], reps: in
     if unscored:
         lines += ["", "Not scored (the reference at or below the random policy: no scale): " + ", ".join(
             f"{task} (reference {ref:.3g}, random {rnd:.3g})" for task, (ref, rnd) in unscored.items()) + "."]
+    partial = {t: [c for c in cores if not by_core[c]] for t, by_core in per_task.items() if not all(by_core.values())}
+    if partial:
+        lines += ["", "Left out of the aggregate (a core without runs there): " + ", ".join(
+            f"{task} ({', '.join(missing)})" for task, missing in partial.items()) + "."]
     if matrix and next(iter(matrix.values())).size:
         agg = aggregate(matrix, reps=reps)
         lines += ["", f"Over {next(iter(matrix.values())).shape[1]} tasks x {next(iter(matrix.values())).shape[0]} "
@@ -310,7 +314,7 @@ def report(out: Path, record: dict, tasks: list[str], cores: list[str], reps: in
         speed.setdefault(r["task"], {}).setdefault(r["core"], []).append(r["s_per_1k_steps"])
     lines += ["", "Seconds per 1k steps (collection and training, mean over seeds):", "",
               "| task | " + " | ".join(cores) + " |", "|---|" + "---|" * len(cores)]
-    for task in per_task:
+    for task in [*per_task, *unscored]:
         lines.append(f"| {task} | " + " | ".join(f"{statistics.fmean(speed[task][c]):.2f}" if speed[task].get(c) else "-"
                                                for c in cores) + " |")
     text = "\n".join(lines) + "\n"

@@ -227,3 +227,32 @@ def test_quick_fills_in_what_is_not_given_and_a_given_flag_wins():
     assert (full.tasks, full.seeds, full.frames, full.jobs) == (list(pomdp_suite.TASKS), "0-4", 100_000, 1)
     with pytest.raises(SystemExit):
         pomdp_suite.parse_args(["--jobs", "0"])
+
+
+def test_the_report_says_what_it_leaves_out_and_times_every_task(tmp_path):
+    """A task unscored (its reference at the random policy's level) and one a core lacks are said, not dropped
+    silently: the aggregate over the tasks every core has; the time per step of every task run."""
+    pytest.importorskip("rliable")
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import pomdp_suite
+    finally:
+        sys.path.pop(0)
+    runs = {}
+    for task, cores, value in (("a", ("reference", "ctrnn", "gru"), 1.0), ("b", ("reference", "ctrnn"), 1.0),
+                               ("c", ("reference", "ctrnn", "gru"), -1.0)):
+        for core in cores:
+            for seed in range(2):
+                runs[f"{task}/{core}/{seed}"] = {"task": task, "core": core, "seed": seed, "return": value,
+                                                 "s_per_1k_steps": 2.0 if core == "gru" else 1.0}
+    record = {"random": {"a": 0.0, "b": 0.0, "c": 0.0}, "runs": runs}
+    text = pomdp_suite.report(tmp_path, record, ["a", "b", "c"], ["ctrnn", "gru"], reps=20)
+    assert "Not scored (the reference at or below the random policy: no scale): c (reference -1, random 0)" in text
+    assert "Left out of the aggregate (a core without runs there): b (gru)." in text
+    assert "Over 1 tasks x 2 seeds" in text
+    assert "| a | 1.00 (1.00-1.00) | 1.00 (1.00-1.00) |" in text and "| b | 1.00 (1.00-1.00) | - |" in text
+    speed = text.split("Seconds per 1k steps")[1]
+    assert "| a | 1.00 | 2.00 |" in speed and "| b | 1.00 | - |" in speed and "| c | 1.00 | 2.00 |" in speed
