@@ -10,7 +10,7 @@ noise-free observation); over the suite, the interquartile mean with a 95%
 stratified-bootstrap interval and performance profiles (rliable: the extra
 ``suite``)::
 
-    python benchmarks/pomdp_suite.py --quick --out runs/suite_quick        # a subset, minutes
+    python benchmarks/pomdp_suite.py --quick --out runs/suite_quick        # a subset: ~15 min on two cores
     python benchmarks/pomdp_suite.py --seeds 0-4 --out runs/suite          # every task, 5 seeds
     python benchmarks/pomdp_suite.py --seeds 0-4 --jobs 2 --out runs/suite  # two cells at once (two cores)
     python benchmarks/pomdp_suite.py --report --out runs/suite              # the table and figures again
