@@ -110,6 +110,7 @@ class Cells:
 
     def __init__(self, jobs: int) -> None:
         self.jobs, self.running, self.stopped, self.failed = jobs, {}, None, None
+        self.env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
 
     def start(self, name: str, argv: list[str], done) -> None:
         """Starts a cell (waiting for a free slot first); ``done()`` is called in this thread once it ends well."""
@@ -117,8 +118,7 @@ class Cells:
             self._reap()
         if self.stopped is not None or self.failed is not None:
             return
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
-        proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppo_pomdp.py"), *argv], env=env,
+        proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppo_pomdp.py"), *argv], env=self.env,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                                 start_new_session=True)  # a Ctrl-C at the terminal reaches it once, from here
         reader = threading.Thread(target=self._relay, args=(name, proc.stdout), daemon=True)
@@ -289,7 +289,7 @@ def report(out: Path, record: dict, tasks: list[str], cores: list[str], reps: in
         cells = [f"{statistics.fmean(v):.2f} ({min(v):.2f}-{max(v):.2f})" if v else "-" for v in
                  (by_core[c] for c in cores)]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    for task, (reference, random) in unscored.items():
+    for task in unscored:
         lines.append(f"| {task} | " + " | ".join("-" for _ in cores) + " |")
     if unscored:
         lines += ["", "Not scored (the reference at or below the random policy: no scale): " + ", ".join(

@@ -11,3 +11,18 @@ def flags(base: list[str], **changes) -> list[str]:
         else:
             out += [flag, str(value)]
     return out
+
+
+def benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package), imported once."""
+    import importlib
+    import sys
+    from pathlib import Path
+
+    if name in sys.modules:
+        return sys.modules[name]
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.pop(0)

@@ -1,7 +1,5 @@
 """The sb3 peer (benchmarks/peers.py): the same starts as the recipe's evaluation, and the fields the report reads."""
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -10,11 +8,9 @@ from ctrnn_torchrl.analysis.agents import load_runs
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
 from ctrnn_torchrl.envs.pomdp import make_task_env
 from ctrnn_torchrl.recipes import ppo_pomdp as ppo
+from tests.helpers import benchmark
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("peers", ROOT / "benchmarks" / "peers.py")
-peers = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(peers)
+peers = benchmark("peers")
 
 
 @pytest.mark.parametrize("task", ["Pendulum-v1", "CartPole-v1", "MountainCarContinuous-v0"])
@@ -68,9 +64,7 @@ def test_bad_flags_exit_2():
         assert exc.value.code == 2
 
 
-_sac_spec = importlib.util.spec_from_file_location("sac_peer", ROOT / "benchmarks" / "sac_peer.py")
-sac_peer = importlib.util.module_from_spec(_sac_spec)
-_sac_spec.loader.exec_module(sac_peer)
+sac_peer = benchmark("sac_peer")
 
 
 def test_the_sac_peer_writes_the_recipes_fields_and_is_scored_by_the_recipes_protocol(tmp_path):

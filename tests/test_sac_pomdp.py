@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from tests.helpers import flags
+from tests.helpers import benchmark, flags
 import torch
 from tensordict import TensorDict
 
@@ -322,13 +322,7 @@ def test_the_heads_can_read_the_observation_beside_the_memory(tmp_path):
 
 
 def test_the_update_benchmark_prices_each_configuration(capsys):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sac_update.py"
-    spec = importlib.util.spec_from_file_location("sac_update", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = benchmark("sac_update")
     assert bench.main(["--configs", "ctrnn:16", "mlp:16", "--updates", "1", "--utd", "1", "0.5",
                        "--extra", "--hidden", "8", "--slices", "2", "--slice-len", "12", "--burn-in", "3"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ctrnn:16") or line.startswith("| mlp:16")]

@@ -13,6 +13,7 @@ from torchrl.envs.utils import check_env_specs
 from ctrnn_torchrl.envs import make_task_env
 from ctrnn_torchrl.envs.memory import CueMemoryEnv
 from ctrnn_torchrl.envs.transforms import ObservationNoise
+from tests.helpers import benchmark
 
 torch.set_num_threads(1)
 
@@ -178,25 +179,12 @@ def test_a_random_policys_returns_are_the_same_in_every_process_and_leave_torchs
     assert len(set(first)) == 2  # right and wrong answers both drawn: the actions are random
 
 
-def suite_module():
-    """``benchmarks/pomdp_suite.py`` as a module (benchmarks are scripts, not a package)."""
-    import importlib
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    try:
-        return importlib.import_module("pomdp_suite")
-    finally:
-        sys.path.pop(0)
-
-
 def test_the_suite_runs_its_cells_as_processes_at_once_and_one_suite_a_folder(tmp_path, capsys):
     """Two cells at once, their records merged; a changed setting refused by the cells; a second suite refused."""
     pytest.importorskip("rliable")
     from ctrnn_torchrl.lifecycle import FolderLock
 
-    pomdp_suite = suite_module()
+    pomdp_suite = benchmark("pomdp_suite")
     tiny = ["--num-envs", "2", "--steps", "100", "--batch-size", "100", "--seq-len", "50", "--epochs", "1",
             "--evals", "1", "--eval-episodes", "2", "--head", "8"]
     argv = ["--tasks", "cue10", "--cores", "ctrnn", "mlp", "--seeds", "0", "--frames", "200", "--units", "4",
@@ -216,7 +204,7 @@ def test_the_suite_runs_its_cells_as_processes_at_once_and_one_suite_a_folder(tm
 
 def test_quick_fills_in_what_is_not_given_and_a_given_flag_wins():
     """``--quick``: its tasks, seeds, frames, the four built-in cores and two cells at once; any flag given wins."""
-    pomdp_suite = suite_module()
+    pomdp_suite = benchmark("pomdp_suite")
     quick = pomdp_suite.parse_args(["--quick"])
     assert (quick.tasks, quick.seeds, quick.frames) == (["cartpole", "pendulum-noisy", "cue10"], "0-1", 30_000)
     assert quick.cores == ["ctrnn", "gru", "lstm", "mlp"] and quick.jobs == min(2, os.cpu_count() or 1)
@@ -232,7 +220,7 @@ def test_the_report_says_what_it_leaves_out_and_times_every_task(tmp_path):
     """A task unscored (its reference at the random policy's level) and one a core lacks are said, not dropped
     silently: the aggregate over the tasks every core has; the time per step of every task run."""
     pytest.importorskip("rliable")
-    pomdp_suite = suite_module()
+    pomdp_suite = benchmark("pomdp_suite")
     runs = {}
     for task, cores, value in (("a", ("reference", "ctrnn", "gru"), 1.0), ("b", ("reference", "ctrnn"), 1.0),
                                ("c", ("reference", "ctrnn", "gru"), -1.0)):

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from ctrnn_torchrl.lifecycle import UnsafeFile
+from tests.helpers import benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,11 +102,7 @@ def test_a_planted_sweep_record_is_refused(tmp_path):
 
 
 def test_the_regression_benchmark_refuses_a_planted_record(tmp_path, capsys):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import regression
-    finally:
-        sys.path.pop(0)
+    regression = benchmark("regression")
     marker = tmp_path / "ran"
     good = tmp_path / "good.pt"
     torch.save({"a": torch.ones(2)}, good)
