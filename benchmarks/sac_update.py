@@ -73,11 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ctrnn-sac flags, e.g. --slices 2 --slice-len 120")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    configs = args.config or [
-        (c, ["--core", c.partition(":")[0], "--head", c.partition(":")[2] or "256"]
-         + (["--full-observation"] if c.partition(":")[0] == "mlp" else [])) for c in args.configs]
-    rows = [(name, measure([*(shlex.split(flags) if isinstance(flags, str) else flags), *args.extra], args.updates))
-            for name, flags in configs]
+    configs = args.config or [  # CORE:HEAD as the command line it stands for (the MLP fully observed)
+        (c, f"--core {kind} --head {head or 256}" + (" --full-observation" if kind == "mlp" else ""))
+        for c in args.configs for kind, _, head in [c.partition(":")]]
+    rows = [(name, measure([*shlex.split(flags), *args.extra], args.updates)) for name, flags in configs]
     base = rows[0][1]["update_ms"]
     print("| config | update ms | collect ms/step | steps/s at its utd | "
           + " | ".join(f"at utd {u:g}" for u in args.utd) + f" | update time / {rows[0][0]}'s |")
