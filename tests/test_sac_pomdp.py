@@ -14,7 +14,7 @@ from ctrnn_torchrl.data import pad_slices
 from ctrnn_torchrl.modules import load_policy
 from ctrnn_torchrl.modules.cores import CTRNN_DEFAULTS
 from ctrnn_torchrl.envs.pomdp import make_task_env
-from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss
+from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss, scan_core
 from ctrnn_torchrl.recipes import sac_pomdp as sac
 
 torch.set_num_threads(1)
@@ -108,6 +108,19 @@ def test_burn_in_steps_carry_no_gradient_into_the_losses(core):
     warmed["observation"][:, 0] += 0.5
     torch.manual_seed(2)
     assert not torch.equal(loss(warmed)["loss_qvalue"], a["loss_qvalue"])
+
+
+@pytest.mark.parametrize("core", ["ctrnn", "gru", "lstm"])
+def test_one_pass_over_a_slice_gives_the_burn_in_split_features(core):
+    # the loss's target runs each slice once (no gradient to keep out of the burn-in): the same numbers as the split
+    _, loss, _ = _slices(core, burn_in=2, S=3, L=10)
+    flat = torch.cat([_trials([10, 4, 10])[i] for i in [range(0, 10), range(10, 14), range(14, 24)]])
+    for batch in (pad_slices(flat, 3, 10), _slices(core, burn_in=2, S=3, L=10)[2]):
+        seq = loss._sequence(batch)
+        with torch.no_grad():
+            split, whole = scan_core(loss.critic_core, seq, 2), scan_core(loss.critic_core, seq)
+        assert split.shape[1] == whole.shape[1] - 2 == 9
+        assert torch.equal(whole[:, 2:], split)
 
 
 @pytest.mark.parametrize("core", ["ctrnn", "gru"])
