@@ -8,6 +8,10 @@ fed back) are measured in the same run, through their TensorDict interface:
 (b) forward + backward in recurrent mode over 64 trials of 120 steps (the BPTT
     training path; ``is_init`` at the first step of each trial): ms per call.
 
+Then the agents' memories at the POMDP suite's budget (the registry's cores at a
+GRU's parameters at 64 units, on 4 inputs): forward + backward in recurrent mode
+over chunks of the lengths PPO trains on, ``[chunks, steps]``, against the GRU.
+
 The rounds alternate between the two modules and the best round is kept, so
 that load from other processes affects both alike.
 
@@ -101,7 +105,9 @@ def _floor(cell, td):
     forward = _native.Scan(*map(_native.ptr, (x, u0, None, None, states, act, *saved)))
     backward = _native.Scan(*map(_native.ptr, (x, None, None, None, None, act, *saved, None, g_act, None, grads[0])),
                             grad=_native.net(grads[1:]))
-    keep = (params, grads)  # the structs hold addresses, not the tensors: the closure keeps them alive
+    # the structs hold addresses, not the tensors: the closure keeps every one of them alive (it kept only the
+    # parameters and gradients once, and the kernels wrote into freed buffers: a corrupted heap)
+    keep = (params, grads, x, u0, states, act, saved, g_act)
 
     def run():
         assert keep
@@ -109,6 +115,25 @@ def _floor(cell, td):
         lib.scan_backward_f32(shape, weights, backward)
 
     return run
+
+
+#: [chunks, steps] of the budget rows: CartPole's chunks of 32, Pendulum's of 128, and episodes of a few steps.
+BUDGET_SHAPES = ((8, 32), (2, 128), (32, 8))
+
+
+def _budget(kind: str, chunks: int, steps: int):
+    """Forward + backward of the registry's ``kind`` core at the suite's budget over ``[chunks, steps]``."""
+    from ctrnn_torchrl.modules.cores import core_parameters, make_core, units_for_budget
+
+    size = 4
+    target = core_parameters([make_core("gru", size, 64, prefix="b")])
+    core = make_core(kind, size, units_for_budget(kind, size, target), prefix="a")
+    primers = core.make_tensordict_primer().primers
+    td = TensorDict({"observation": torch.randn(chunks, steps, size),
+                     "is_init": torch.zeros(chunks, steps, 1, dtype=torch.bool),
+                     **{k: torch.zeros(chunks, steps, *primers[k].shape) for k in primers.keys()}}, [chunks, steps])
+    td["is_init"][:, 0] = True
+    return _train(core, core.out_keys[0], td)
 
 
 def _best(runs: dict, calls: int, rounds: int) -> dict:
@@ -159,6 +184,12 @@ def main() -> None:
               f"{'<= ' + str(target) if target else '':>7}")
     print(f"ratio = CTRNN / GRU; ours / floor: (c) {fused['ctrnn'] / floor['ctrnn']:.2f}, "
           f"(d) {module['ctrnn'] / floor['ctrnn']:.2f} (goal <= 1.5)")
+    print("\nThe suite's memories (a GRU's parameters at 64 units, 4 inputs), recurrent fwd+bwd [ms/call]:")
+    print(f"{'[chunks, steps]':16} {'CTRNN':>8} {'GRU':>8} {'LSTM':>8} {'CTRNN/GRU':>10} {'LSTM/GRU':>9}")
+    for chunks, steps in BUDGET_SHAPES:
+        best = _best({k: _budget(k, chunks, steps) for k in ("ctrnn", "gru", "lstm")}, 5, args.rounds)
+        print(f"{str([chunks, steps]):16} {best['ctrnn'] * 1e3:>8.2f} {best['gru'] * 1e3:>8.2f} {best['lstm'] * 1e3:>8.2f} "
+              f"{best['ctrnn'] / best['gru']:>10.2f} {best['lstm'] / best['gru']:>9.2f}")
 
 
 if __name__ == "__main__":

@@ -403,16 +403,25 @@ INLINE void FN(step)(const int L, const int WL, const Shape *n, const FN(Weights
 
 /* BPTT through one step: g comes in as dL/du(t+1) (from the later steps and this step's outputs) and leaves as
  * dL/du(t). The parameters' gradients add up in acc, the leak's only where acc has them; g_x (or NULL) gets
- * dL/dx(t). gy [S], gh [H] and gr [R] are scratch. */
-INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, const REAL *restrict x,
-                          const REAL *restrict r, const REAL *restrict h, const REAL *restrict y,
-                          const REAL *restrict prev, REAL *restrict g, REAL *restrict gy, REAL *restrict gh,
-                          REAL *restrict gr, const FN(Grads) *acc, REAL *restrict g_x) {
+ * dL/dx(t). gy [S], gh [H] and gr [R] are scratch. With one lane (L = 1), wt (or NULL) holds w_out and w_rec
+ * transposed ([S][H] and [H][R]): the two products through them then read memory in order, each sum still over
+ * the same terms in the same order, so the numbers are those of w. */
+INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, const FN(Weights) *wt,
+                          const REAL *restrict x, const REAL *restrict r, const REAL *restrict h,
+                          const REAL *restrict y, const REAL *restrict prev, REAL *restrict g, REAL *restrict gy,
+                          REAL *restrict gh, REAL *restrict gr, const FN(Grads) *acc, REAL *restrict g_x) {
     const int64_t I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
+    const int transposed = L == 1 && wt != NULL;
     for (int64_t s = 0; s < S; s++) LANES V(gy, s) = V(g, s) * (V(w->gain, s) * (V(y, s) * ((REAL)1 - V(y, s))));
     for (int64_t j = 0; j < H; j++) LANES V(gh, j) = 0;
-    for (int64_t s = 0; s < S; s++)
-        for (int64_t j = 0; j < H; j++) LANES V(gh, j) = V(gh, j) + V(gy, s) * V(w->w_out, j * S + s);
+    if (transposed)
+        for (int64_t s = 0; s < S; s++) {
+            const REAL *restrict row = wt->w_out + s * H, gys = gy[s];
+            for (int64_t j = 0; j < H; j++) gh[j] = gh[j] + gys * row[j];
+        }
+    else
+        for (int64_t s = 0; s < S; s++)
+            for (int64_t j = 0; j < H; j++) LANES V(gh, j) = V(gh, j) + V(gy, s) * V(w->w_out, j * S + s);
     for (int64_t j = 0; j < H; j++) LANES V(gh, j) = V(gh, j) * (V(h, j) * ((REAL)1 - V(h, j)));
     if (acc->decay)
         for (int64_t s = 0; s < S; s++) LANES {
@@ -438,8 +447,14 @@ INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, con
     /* dL/du(t): the leak, and the recurrent inputs of Eq. 6 */
     for (int64_t s = 0; s < S; s++) LANES V(g, s) = V(g, s) * V(w->decay, s);
     for (int64_t k = 0; k < R; k++) LANES V(gr, k) = 0;
-    for (int64_t j = 0; j < H; j++)
-        for (int64_t k = 0; k < R; k++) LANES V(gr, k) = V(gr, k) + V(gh, j) * V(w->w_rec, k * H + j);
+    if (transposed)
+        for (int64_t j = 0; j < H; j++) {
+            const REAL *restrict row = wt->w_rec + j * R, ghj = gh[j];
+            for (int64_t k = 0; k < R; k++) gr[k] = gr[k] + ghj * row[k];
+        }
+    else
+        for (int64_t j = 0; j < H; j++)
+            for (int64_t k = 0; k < R; k++) LANES V(gr, k) = V(gr, k) + V(gh, j) * V(w->w_rec, k * H + j);
     for (int64_t k = 0; k < R; k++)
         LANES V(g, n->rec[k]) = V(g, n->rec[k]) + V(gr, k) * (V(r, k) * ((REAL)1 - V(r, k)));
 }
@@ -481,8 +496,8 @@ INLINE void FN(scan)(const int L, const Shape *n, const FN(Weights) *w, const Sc
 /* BPTT of FN(scan) with the upstream gradients g_states, g_act (either may be NULL), each sequence from its last
  * step: the parameters' gradients add up in acc over the sequences in order, then over time; g_x and g_u0 (or
  * NULL) get the inputs' and u0's. g [S], gy [S], gh [H], gr [R] are scratch. */
-INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, const Scan *sc, int64_t first,
-                          const FN(Grads) *acc, REAL *g, REAL *gy, REAL *gh, REAL *gr) {
+INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, const FN(Weights) *wt, const Scan *sc,
+                          int64_t first, const FN(Grads) *acc, REAL *g, REAL *gy, REAL *gh, REAL *gr) {
     const int64_t T = n->steps, I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
     const REAL *x = sc->x, *act = sc->act, *g_states = sc->g_states, *g_act = sc->g_act;
     const REAL *sr = sc->saved_r, *sh = sc->saved_h, *sy = sc->saved_y, *sprev = sc->saved_prev;
@@ -502,7 +517,7 @@ INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, con
                 if (g_act) gs = gs + V(g_act, i * S + s) * (V(act, i * S + s) * ((REAL)1 - V(act, i * S + s)));
                 V(g, s) = gs;
             }
-            FN(step_back)(L, n, w, x + i * I * L, sr + i * R * L, sh + i * H * L, sy + i * S * L,
+            FN(step_back)(L, n, w, wt, x + i * I * L, sr + i * R * L, sh + i * H * L, sy + i * S * L,
                           sprev ? sprev + i * S * L : NULL, g, gy, gh, gr, acc, g_x ? g_x + i * I * L : NULL);
             if (sc->reset && sc->reset[i])
                 for (int64_t s = 0; s < S; s++) LANES V(g, s) = 0;
@@ -536,14 +551,17 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
     const int64_t count = param_count(n);
     int64_t size[N_PARAMS];
     param_sizes(n, size);
+    const int64_t H = n->hidden, S = n->units, R = n->recurrent;
     REAL *g, *gy, *gh, *gr;
     double *acc;
+    FN(Weights) wt = {0};
     Arena arena = {0};
     for (int pass = 0; pass < 2; pass++) {
         if (pass == 1 && open_arena(&arena) != KERNEL_OK) return KERNEL_NO_MEMORY;
         acc = take(&arena, count, sizeof(double));
-        g = take(&arena, n->units, sizeof(REAL)), gy = take(&arena, n->units, sizeof(REAL));
-        gh = take(&arena, n->hidden, sizeof(REAL)), gr = take(&arena, n->recurrent, sizeof(REAL));
+        g = take(&arena, S, sizeof(REAL)), gy = take(&arena, S, sizeof(REAL));
+        gh = take(&arena, H, sizeof(REAL)), gr = take(&arena, R, sizeof(REAL));
+        wt.w_out = take(&arena, H * S, sizeof(REAL)), wt.w_rec = take(&arena, R * H, sizeof(REAL));
     }
     int64_t at[N_PARAMS];
     param_starts(n, L, at);
@@ -552,7 +570,11 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
     for (int64_t e = 0; e < n->learners; e++) {
         const FN(Weights) w = FN(weights_of)(net, n, e), out = FN(weights_of)(&sc->grad, n, e);
         memset(acc, 0, sizeof(double) * count);
-        FN(scan_back)(L, n, &w, sc, e * n->trials, &a, g, gy, gh, gr);
+        for (int64_t j = 0; j < H; j++) /* w_out and w_rec transposed, for step_back's products */
+            for (int64_t s = 0; s < S; s++) wt.w_out[s * H + j] = w.w_out[j * S + s];
+        for (int64_t k = 0; k < R; k++)
+            for (int64_t j = 0; j < H; j++) wt.w_rec[j * R + k] = w.w_rec[k * H + j];
+        FN(scan_back)(L, n, &w, &wt, sc, e * n->trials, &a, g, gy, gh, gr);
         for (int q = 0; q < N_PARAMS; q++) COPY_LANE(size[q], out.p[q], 1, 0, a.p[q], 1, 0);
     }
     free(arena.base);
@@ -732,7 +754,7 @@ INLINE int FN(train)(const int L, const Shape *n, const Net *net, const Train *t
             FN(scan)(L, n, &wk.w, &trials, 0, wk.u, wk.d, wk.z);
             FN(loss)(L, n, tr, &wk);
             memset(acc.w_in, 0, sizeof(double) * (wk.grad.decay - wk.grad.w_in));
-            FN(scan_back)(L, n, &wk.w, &trials, 0, &acc, wk.g, wk.gy, wk.gh, wk.gr);
+            FN(scan_back)(L, n, &wk.w, NULL, &trials, 0, &acc, wk.g, wk.gy, wk.gh, wk.gr);
             FN(adam)(tr, &wk, tr->step0 + (double)ep + 1.0);
         }
         for (int l = 0; l < L && g0 + l < E; l++) {
