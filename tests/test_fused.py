@@ -166,3 +166,14 @@ def test_the_native_scan_takes_inputs_that_are_not_contiguous():
     (g,) = torch.autograd.grad(states.sum(), [cell.w_rec])
     (g_ref,) = torch.autograd.grad(reference.sum(), [cell.w_rec])
     torch.testing.assert_close(g, g_ref)
+
+
+def test_the_module_benchmark_runs_to_its_budget_rows(monkeypatch, capsys):
+    # its bare-kernel floor once kept only some of the buffers its structs point to alive: the kernels wrote into
+    # freed memory and the script aborted on a corrupted heap
+    from tests.helpers import benchmark
+
+    monkeypatch.setattr("sys.argv", ["ctrnn_module.py", "--rounds", "1"])
+    benchmark("ctrnn_module").main()
+    out = capsys.readouterr().out
+    assert "floor: the bare scan kernels" in out and all(f"[{c}, {s}]" in out for c, s in ((8, 32), (2, 128), (32, 8)))
