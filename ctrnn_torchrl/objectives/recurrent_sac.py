@@ -159,9 +159,9 @@ class RecurrentSACLoss(SACLoss):
         actor = scan_core(self.actor_core, seq, b)
         with self.critic_core_params.to_module(self.critic_core):
             critic = scan_core(self.critic_core, seq, b)
-        # .data: tensordict 0.14's to_module, on leaving, turns the entries of the TensorDict it swapped in
+        # The target carries no gradient at all: one pass over each whole slice gives the burn-in's state and the
+        # rest. .data: tensordict 0.14's to_module, on leaving, turns the entries of the TensorDict it swapped in
         # into Parameters that require grad (SoftUpdate then refuses them); a detached view leaves them be
-        # the target carries no gradient at all: one pass over the whole slice gives the burn-in's state and the rest
         with torch.no_grad(), self.target_critic_core_params.data.to_module(self.critic_core):
             target = scan_core(self.critic_core, seq)[:, b:]
         a_key, q_key = self.actor_core.out_keys[0], self.critic_core.out_keys[0]
