@@ -401,6 +401,16 @@ INLINE void FN(step)(const int L, const int WL, const Shape *n, const FN(Weights
 }
 #undef W
 
+/* out[k] += sum over i of in[i] m[i][k], for k < cols, the rows i < rows in order: a product through a matrix
+ * stored by its rows, read in memory order (each out[k] a sum of the same terms in the same order as by columns). */
+INLINE void FN(add_rows)(const int64_t rows, const int64_t cols, const REAL *restrict in, const REAL *restrict m,
+                         REAL *restrict out) {
+    for (int64_t i = 0; i < rows; i++) {
+        const REAL *restrict row = m + i * cols, v = in[i];
+        for (int64_t k = 0; k < cols; k++) out[k] = out[k] + v * row[k];
+    }
+}
+
 /* BPTT through one step: g comes in as dL/du(t+1) (from the later steps and this step's outputs) and leaves as
  * dL/du(t). The parameters' gradients add up in acc, the leak's only where acc has them; g_x (or NULL) gets
  * dL/dx(t). gy [S], gh [H] and gr [R] are scratch. With one lane (L = 1), wt (or NULL) holds w_out and w_rec
@@ -415,10 +425,7 @@ INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, con
     for (int64_t s = 0; s < S; s++) LANES V(gy, s) = V(g, s) * (V(w->gain, s) * (V(y, s) * ((REAL)1 - V(y, s))));
     for (int64_t j = 0; j < H; j++) LANES V(gh, j) = 0;
     if (transposed)
-        for (int64_t s = 0; s < S; s++) {
-            const REAL *restrict row = wt->w_out + s * H, gys = gy[s];
-            for (int64_t j = 0; j < H; j++) gh[j] = gh[j] + gys * row[j];
-        }
+        FN(add_rows)(S, H, gy, wt->w_out, gh);
     else
         for (int64_t s = 0; s < S; s++)
             for (int64_t j = 0; j < H; j++) LANES V(gh, j) = V(gh, j) + V(gy, s) * V(w->w_out, j * S + s);
@@ -448,10 +455,7 @@ INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, con
     for (int64_t s = 0; s < S; s++) LANES V(g, s) = V(g, s) * V(w->decay, s);
     for (int64_t k = 0; k < R; k++) LANES V(gr, k) = 0;
     if (transposed)
-        for (int64_t j = 0; j < H; j++) {
-            const REAL *restrict row = wt->w_rec + j * R, ghj = gh[j];
-            for (int64_t k = 0; k < R; k++) gr[k] = gr[k] + ghj * row[k];
-        }
+        FN(add_rows)(H, R, gh, wt->w_rec, gr);
     else
         for (int64_t j = 0; j < H; j++)
             for (int64_t k = 0; k < R; k++) LANES V(gr, k) = V(gr, k) + V(gh, j) * V(w->w_rec, k * H + j);
