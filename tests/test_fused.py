@@ -4,6 +4,7 @@ import torch
 from tensordict import TensorDict
 
 from ctrnn_torchrl.modules import CTRNNCell
+from tests.helpers import benchmark
 
 
 def _cell(feedback=(1, 2), seed=0, **kw):
@@ -171,8 +172,6 @@ def test_the_native_scan_takes_inputs_that_are_not_contiguous():
 def test_the_module_benchmark_runs_to_its_budget_rows(monkeypatch, capsys):
     # its bare-kernel floor once kept only some of the buffers its structs point to alive: the kernels wrote into
     # freed memory and the script aborted on a corrupted heap
-    from tests.helpers import benchmark
-
     monkeypatch.setattr("sys.argv", ["ctrnn_module.py", "--rounds", "1"])
     benchmark("ctrnn_module").main()
     out = capsys.readouterr().out
