@@ -176,3 +176,31 @@ def test_the_module_benchmark_runs_to_its_budget_rows(monkeypatch, capsys):
     benchmark("ctrnn_module").main()
     out = capsys.readouterr().out
     assert "floor: the bare scan kernels" in out and all(f"[{c}, {s}]" in out for c, s in ((8, 32), (2, 128), (32, 8)))
+
+
+def test_the_native_bptt_at_sizes_off_its_blocks_with_padding_and_stacked_learners():
+    """The kernels' weight gradients are summed after the time loop in blocks of 4 x 8: sizes that are not
+    multiples of them, two stacked learners, resets and inactive (padded) sequences, against autograd."""
+    from ctrnn_torchrl import _native
+
+    if not _native.available():
+        pytest.skip("the native kernels are not built")
+    torch.manual_seed(0)
+    cells = [CTRNNCell(3, 11, 4, 6, feedback=(0, 2), tau=[2.0, 3, 4, 5, 6, 7, 8, 9, 2, 3]).double() for _ in range(2)]
+    params = TensorDict.from_modules(*cells, as_module=True)
+    x = torch.randn(2, 5, 13, 3, dtype=torch.float64, requires_grad=True)
+    u = torch.randn(2, 5, 10, dtype=torch.float64, requires_grad=True)
+    is_init = torch.rand(2, 5, 13, 1) < 0.15
+    active = torch.tensor([[True, False, True, True, False], [True, True, False, True, True]])
+    w_out, w_ctx = torch.randn(2, 5, 13, 6, dtype=torch.float64), torch.randn(2, 5, 13, 4, dtype=torch.float64)
+    mask = active[..., None, None].double()
+    leaves = [x, u] + [v for v in params.values(True, True) if v.requires_grad]
+    grads = []
+    with params.to_module(cells[0]):
+        for fused in (False, True):
+            out, ctx, _ = cells[0].scan(x, u, is_init, fused=fused, active=active if fused else None)
+            grads.append(torch.autograd.grad(((out * w_out).sum(-1, True) * mask).sum()
+                                             + ((ctx * w_ctx).sum(-1, True) * mask).sum(), leaves))
+    for ref, native in zip(*grads):
+        assert ref.abs().sum() > 0
+        torch.testing.assert_close(native, ref, atol=1e-12, rtol=0)

@@ -377,6 +377,39 @@ static FN(Weights) FN(weights_of)(const Net *net, const Shape *n, int64_t e) {
     return w;
 }
 
+/* A vector of 32 bytes (GCC's vector extension: each operation elementwise, in IEEE arithmetic), at any address. */
+#define VEC (32 / (int)sizeof(REAL))
+typedef REAL FN(Vec) __attribute__((vector_size(32), aligned(sizeof(REAL))));
+
+/* out[k0 + q] += sum over i of in[i] m[i][k0 + q], for q < count VEC, the rows i < rows in order, the sums held
+ * in registers through all the rows (count a constant where it is inlined). */
+INLINE void FN(rows_block)(const int64_t rows, const int64_t cols, const int64_t k0, const int count,
+                           const REAL *restrict in, const REAL *restrict m, REAL *restrict out) {
+    FN(Vec) a[8];
+    for (int q = 0; q < count; q++) a[q] = *(const FN(Vec) *)(out + k0 + q * VEC);
+    for (int64_t i = 0; i < rows; i++) {
+        const REAL *restrict row = m + i * cols + k0, v = in[i];
+        for (int q = 0; q < count; q++) a[q] = a[q] + v * *(const FN(Vec) *)(row + q * VEC);
+    }
+    for (int q = 0; q < count; q++) *(FN(Vec) *)(out + k0 + q * VEC) = a[q];
+}
+
+/* out[k] += sum over i of in[i] m[i][k], for k < cols, the rows i < rows in order: a product through a matrix
+ * stored by its rows, read in memory order (each out[k] a sum of the same terms in the same order as by columns).
+ * The columns go in blocks whose sums stay in registers through all the rows (not inlined, so that they do),
+ * from eight vectors wide down to one, then one by one: the same sums, without a load and a store per row. */
+static __attribute__((noinline)) void FN(add_rows)(const int64_t rows, const int64_t cols, const REAL *restrict in,
+                                                   const REAL *restrict m, REAL *restrict out) {
+    int64_t k0 = 0;
+    for (; k0 + 8 * VEC <= cols; k0 += 8 * VEC) FN(rows_block)(rows, cols, k0, 8, in, m, out);
+    if (k0 + 4 * VEC <= cols) FN(rows_block)(rows, cols, k0, 4, in, m, out), k0 += 4 * VEC;
+    if (k0 + 2 * VEC <= cols) FN(rows_block)(rows, cols, k0, 2, in, m, out), k0 += 2 * VEC;
+    if (k0 + VEC <= cols) FN(rows_block)(rows, cols, k0, 1, in, m, out), k0 += VEC;
+    for (int64_t i = 0; i < rows; i++)
+        for (int64_t k = k0; k < cols; k++) out[k] = out[k] + in[i] * m[i * cols + k];
+}
+#undef VEC
+
 /* One step of Eqs. 6, 8 and 10 in L lanes: the recurrent inputs r = sigmoid(u[rec]), the hidden units h (Eq. 6),
  * y (Eq. 8), u <- offset + decay u + gain y (Eq. 10). Each output's sum runs over its inputs in order; d [H] and
  * z [S] are scratch. The weights w have WL lanes: L (a network per lane) or 1 (one network for every lane). */
@@ -387,35 +420,34 @@ INLINE void FN(step)(const int L, const int WL, const Shape *n, const FN(Weights
     const int64_t I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
     for (int64_t k = 0; k < R; k++) LANES V(r, k) = FN(sig)(V(u, n->rec[k]));
     for (int64_t j = 0; j < H; j++) LANES V(d, j) = W(w->b_h, j);
-    for (int64_t c = 0; c < I; c++)
-        for (int64_t j = 0; j < H; j++) LANES V(d, j) = V(d, j) + V(x, c) * W(w->w_in, c * H + j);
-    for (int64_t k = 0; k < R; k++)
-        for (int64_t j = 0; j < H; j++) LANES V(d, j) = V(d, j) + V(r, k) * W(w->w_rec, k * H + j);
+    if (L == 1 && WL == 1) { /* one sequence: the same sums through add_rows */
+        FN(add_rows)(I, H, x, w->w_in, d);
+        FN(add_rows)(R, H, r, w->w_rec, d);
+    } else {
+        for (int64_t c = 0; c < I; c++)
+            for (int64_t j = 0; j < H; j++) LANES V(d, j) = V(d, j) + V(x, c) * W(w->w_in, c * H + j);
+        for (int64_t k = 0; k < R; k++)
+            for (int64_t j = 0; j < H; j++) LANES V(d, j) = V(d, j) + V(r, k) * W(w->w_rec, k * H + j);
+    }
     for (int64_t j = 0; j < H; j++) LANES V(h, j) = FN(sig)(V(d, j));
     for (int64_t s = 0; s < S; s++) LANES V(z, s) = W(w->b_out, s);
-    for (int64_t j = 0; j < H; j++)
-        for (int64_t s = 0; s < S; s++) LANES V(z, s) = V(z, s) + V(h, j) * W(w->w_out, j * S + s);
+    if (L == 1 && WL == 1)
+        FN(add_rows)(H, S, h, w->w_out, z);
+    else
+        for (int64_t j = 0; j < H; j++)
+            for (int64_t s = 0; s < S; s++) LANES V(z, s) = V(z, s) + V(h, j) * W(w->w_out, j * S + s);
     for (int64_t s = 0; s < S; s++) LANES V(y, s) = FN(sig)(V(z, s));
     for (int64_t s = 0; s < S; s++)
         LANES V(u, s) = (W(w->offset, s) + W(w->decay, s) * V(u, s)) + W(w->gain, s) * V(y, s);
 }
 #undef W
 
-/* out[k] += sum over i of in[i] m[i][k], for k < cols, the rows i < rows in order: a product through a matrix
- * stored by its rows, read in memory order (each out[k] a sum of the same terms in the same order as by columns). */
-INLINE void FN(add_rows)(const int64_t rows, const int64_t cols, const REAL *restrict in, const REAL *restrict m,
-                         REAL *restrict out) {
-    for (int64_t i = 0; i < rows; i++) {
-        const REAL *restrict row = m + i * cols, v = in[i];
-        for (int64_t k = 0; k < cols; k++) out[k] = out[k] + v * row[k];
-    }
-}
-
 /* BPTT through one step: g comes in as dL/du(t+1) (from the later steps and this step's outputs) and leaves as
  * dL/du(t). The parameters' gradients add up in acc, the leak's only where acc has them; g_x (or NULL) gets
- * dL/dx(t). gy [S], gh [H] and gr [R] are scratch. With one lane (L = 1), wt (or NULL) holds w_out and w_rec
- * transposed ([S][H] and [H][R]): the two products through them then read memory in order, each sum still over
- * the same terms in the same order, so the numbers are those of w. */
+ * dL/dx(t). gy [S], gh [H] and gr [R] are scratch. With one lane (L = 1), wt (or NULL) holds w_out, w_rec and
+ * w_in transposed ([S][H], [H][R] and [H][I]): the three products through them then read memory in order, each
+ * sum still over the same terms in the same order, so the numbers are those of w. The three matrices' gradients
+ * add up in acc where acc has them (NULL: contract_rows sums them after the loop). */
 INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, const FN(Weights) *wt,
                           const REAL *restrict x, const REAL *restrict r, const REAL *restrict h,
                           const REAL *restrict y, const REAL *restrict prev, REAL *restrict g, REAL *restrict gy,
@@ -437,15 +469,19 @@ INLINE void FN(step_back)(const int L, const Shape *n, const FN(Weights) *w, con
             V(acc->offset, s) += (double)V(g, s);
         }
     for (int64_t s = 0; s < S; s++) LANES V(acc->b_out, s) += (double)V(gy, s);
-    for (int64_t j = 0; j < H; j++) {
-        for (int64_t s = 0; s < S; s++) LANES V(acc->w_out, j * S + s) += (double)V(h, j) * (double)V(gy, s);
-        LANES V(acc->b_h, j) += (double)V(gh, j);
+    for (int64_t j = 0; j < H; j++) LANES V(acc->b_h, j) += (double)V(gh, j);
+    if (acc->w_out) {
+        for (int64_t j = 0; j < H; j++)
+            for (int64_t s = 0; s < S; s++) LANES V(acc->w_out, j * S + s) += (double)V(h, j) * (double)V(gy, s);
+        for (int64_t k = 0; k < R; k++)
+            for (int64_t j = 0; j < H; j++) LANES V(acc->w_rec, k * H + j) += (double)V(r, k) * (double)V(gh, j);
+        for (int64_t c = 0; c < I; c++)
+            for (int64_t j = 0; j < H; j++) LANES V(acc->w_in, c * H + j) += (double)V(x, c) * (double)V(gh, j);
     }
-    for (int64_t k = 0; k < R; k++)
-        for (int64_t j = 0; j < H; j++) LANES V(acc->w_rec, k * H + j) += (double)V(r, k) * (double)V(gh, j);
-    for (int64_t c = 0; c < I; c++)
-        for (int64_t j = 0; j < H; j++) LANES V(acc->w_in, c * H + j) += (double)V(x, c) * (double)V(gh, j);
-    if (g_x)
+    if (g_x && transposed) {
+        for (int64_t c = 0; c < I; c++) g_x[c] = 0;
+        FN(add_rows)(H, I, gh, wt->w_in, g_x);
+    } else if (g_x)
         for (int64_t c = 0; c < I; c++) LANES {
             REAL v = 0;
             for (int64_t j = 0; j < H; j++) v = v + V(gh, j) * V(w->w_in, c * H + j);
@@ -499,9 +535,11 @@ INLINE void FN(scan)(const int L, const Shape *n, const FN(Weights) *w, const Sc
 
 /* BPTT of FN(scan) with the upstream gradients g_states, g_act (either may be NULL), each sequence from its last
  * step: the parameters' gradients add up in acc over the sequences in order, then over time; g_x and g_u0 (or
- * NULL) get the inputs' and u0's. g [S], gy [S], gh [H], gr [R] are scratch. */
+ * NULL) get the inputs' and u0's. g [S], gy [S], gh [H], gr [R] are scratch. With keep_gy and keep_gh ([.., S]
+ * and [.., H] like saved_y and saved_h, or NULL), each step's gy and gh stay there, for contract_rows. */
 INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, const FN(Weights) *wt, const Scan *sc,
-                          int64_t first, const FN(Grads) *acc, REAL *g, REAL *gy, REAL *gh, REAL *gr) {
+                          int64_t first, const FN(Grads) *acc, REAL *g, REAL *gy, REAL *gh, REAL *gr,
+                          REAL *keep_gy, REAL *keep_gh) {
     const int64_t T = n->steps, I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
     const REAL *x = sc->x, *act = sc->act, *g_states = sc->g_states, *g_act = sc->g_act;
     const REAL *sr = sc->saved_r, *sh = sc->saved_h, *sy = sc->saved_y, *sprev = sc->saved_prev;
@@ -522,7 +560,8 @@ INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, con
                 V(g, s) = gs;
             }
             FN(step_back)(L, n, w, wt, x + i * I * L, sr + i * R * L, sh + i * H * L, sy + i * S * L,
-                          sprev ? sprev + i * S * L : NULL, g, gy, gh, gr, acc, g_x ? g_x + i * I * L : NULL);
+                          sprev ? sprev + i * S * L : NULL, g, keep_gy ? keep_gy + i * S * L : gy,
+                          keep_gh ? keep_gh + i * H * L : gh, gr, acc, g_x ? g_x + i * I * L : NULL);
             if (sc->reset && sc->reset[i])
                 for (int64_t s = 0; s < S; s++) LANES V(g, s) = 0;
         }
@@ -530,6 +569,51 @@ INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, con
             for (int64_t s = 0; s < S; s++) LANES V(g_u0 + tb * S * L, s) = V(g, s);
     }
 }
+
+/* The rows order[m] (m < N) of the [.., P] array a (REAL), in double, one after the other: out [N][P]. */
+static void FN(rows_in_order)(const int64_t N, const int64_t *restrict order, const REAL *restrict a,
+                              const int64_t P, double *restrict out) {
+    for (int64_t m = 0; m < N; m++)
+        for (int64_t p = 0; p < P; p++) out[m * P + p] = (double)a[order[m] * P + p];
+}
+
+/* out[p][q] += sum over m < N, in order, of a[m][p] b[m][q] (a [N][P], b [N][Q]): one weight's gradient as
+ * step_back sums it, step by step, each element the same terms in the same order (a and b are floats in double:
+ * each product exact, the sum the only rounding, as there), but the sums held in registers through all the
+ * steps, in blocks of 4 rows by 8 columns. */
+#ifndef CONTRACT_ROWS
+#define CONTRACT_ROWS
+typedef double DVec4 __attribute__((vector_size(32), aligned(8)));
+static __attribute__((noinline)) void contract_rows(const int64_t N, const double *restrict a, const int64_t P,
+                                                    const double *restrict b, const int64_t Q,
+                                                    double *restrict out) {
+    const int64_t P4 = P - P % 4, Q8 = Q - Q % 8;
+    for (int64_t p0 = 0; p0 < P4; p0 += 4)
+        for (int64_t q0 = 0; q0 < Q8; q0 += 8) {
+            DVec4 acc[4][2];
+            for (int u = 0; u < 4; u++)
+                for (int v = 0; v < 2; v++) acc[u][v] = *(const DVec4 *)(out + (p0 + u) * Q + q0 + 4 * v);
+            for (int64_t m = 0; m < N; m++) {
+                const DVec4 b0 = *(const DVec4 *)(b + m * Q + q0), b1 = *(const DVec4 *)(b + m * Q + q0 + 4);
+                for (int u = 0; u < 4; u++) {
+                    const double av = a[m * P + p0 + u];
+                    acc[u][0] = acc[u][0] + av * b0;
+                    acc[u][1] = acc[u][1] + av * b1;
+                }
+            }
+            for (int u = 0; u < 4; u++)
+                for (int v = 0; v < 2; v++) *(DVec4 *)(out + (p0 + u) * Q + q0 + 4 * v) = acc[u][v];
+        }
+    if (Q8 == Q && P4 == P) return;
+    for (int64_t m = 0; m < N; m++) { /* the rest, step by step (many sums side by side) */
+        const double *restrict am = a + m * P, *restrict bm = b + m * Q;
+        for (int64_t p = 0; p < P4; p++)
+            for (int64_t q = Q8; q < Q; q++) out[p * Q + q] += am[p] * bm[q];
+        for (int64_t p = P4; p < P; p++)
+            for (int64_t q = 0; q < Q; q++) out[p * Q + q] += am[p] * bm[q];
+    }
+}
+#endif
 
 /* The scan of each learner's B sequences [E, B, T, ...], for autograd (modules/fused.py). */
 int FN(scan_forward)(const Shape *n, const Net *net, const Scan *sc) {
@@ -556,8 +640,10 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
     int64_t size[N_PARAMS];
     param_sizes(n, size);
     const int64_t H = n->hidden, S = n->units, R = n->recurrent;
-    REAL *g, *gy, *gh, *gr;
-    double *acc;
+    const int64_t B = n->trials, T = n->steps, I = n->inputs, all = n->learners * B * T;
+    REAL *g, *gy, *gh, *gr, *keep_gy, *keep_gh;
+    double *acc, *da, *dgh, *dgy, *dx;
+    int64_t *order;
     FN(Weights) wt = {0};
     Arena arena = {0};
     for (int pass = 0; pass < 2; pass++) {
@@ -566,19 +652,36 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
         g = take(&arena, S, sizeof(REAL)), gy = take(&arena, S, sizeof(REAL));
         gh = take(&arena, H, sizeof(REAL)), gr = take(&arena, R, sizeof(REAL));
         wt.w_out = take(&arena, H * S, sizeof(REAL)), wt.w_rec = take(&arena, R * H, sizeof(REAL));
+        wt.w_in = take(&arena, I * H, sizeof(REAL));
+        keep_gy = take(&arena, all * S, sizeof(REAL)), keep_gh = take(&arena, all * H, sizeof(REAL));
+        order = take(&arena, B * T, sizeof(int64_t));
+        da = take(&arena, B * T * (H > R ? H : R), sizeof(double)), dgh = take(&arena, B * T * H, sizeof(double));
+        dgy = take(&arena, B * T * S, sizeof(double)), dx = take(&arena, B * T * I, sizeof(double));
     }
     int64_t at[N_PARAMS];
     param_starts(n, L, at);
-    FN(Grads) a;
+    FN(Grads) a, vectors;
     POINT(a, acc, at);
+    vectors = a; /* what step_back sums step by step: all but the three matrices, summed by FN(contract) */
+    vectors.w_in = vectors.w_rec = vectors.w_out = NULL;
     for (int64_t e = 0; e < n->learners; e++) {
         const FN(Weights) w = FN(weights_of)(net, n, e), out = FN(weights_of)(&sc->grad, n, e);
         memset(acc, 0, sizeof(double) * count);
-        for (int64_t j = 0; j < H; j++) /* w_out and w_rec transposed, for step_back's products */
+        for (int64_t j = 0; j < H; j++) /* w_out, w_rec and w_in transposed, for step_back's products */
             for (int64_t s = 0; s < S; s++) wt.w_out[s * H + j] = w.w_out[j * S + s];
         for (int64_t k = 0; k < R; k++)
             for (int64_t j = 0; j < H; j++) wt.w_rec[j * R + k] = w.w_rec[k * H + j];
-        FN(scan_back)(L, n, &w, &wt, sc, e * n->trials, &a, g, gy, gh, gr);
+        for (int64_t c = 0; c < I; c++)
+            for (int64_t j = 0; j < H; j++) wt.w_in[j * I + c] = w.w_in[c * H + j];
+        FN(scan_back)(L, n, &w, &wt, sc, e * B, &vectors, g, gy, gh, gr, keep_gy, keep_gh);
+        int64_t N = 0; /* the steps in scan_back's order: the active sequences in order, each from its end */
+        for (int64_t tb = e * B; tb < (e + 1) * B; tb++)
+            if (!sc->active || sc->active[tb])
+                for (int64_t i = tb * T + T - 1; i >= tb * T; i--) order[N++] = i;
+        FN(rows_in_order)(N, order, keep_gy, S, dgy), FN(rows_in_order)(N, order, keep_gh, H, dgh);
+        FN(rows_in_order)(N, order, sc->saved_h, H, da), contract_rows(N, da, H, dgy, S, a.w_out);
+        FN(rows_in_order)(N, order, sc->saved_r, R, da), contract_rows(N, da, R, dgh, H, a.w_rec);
+        FN(rows_in_order)(N, order, sc->x, I, dx), contract_rows(N, dx, I, dgh, H, a.w_in);
         for (int q = 0; q < N_PARAMS; q++) COPY_LANE(size[q], out.p[q], 1, 0, a.p[q], 1, 0);
     }
     free(arena.base);
@@ -758,7 +861,7 @@ INLINE int FN(train)(const int L, const Shape *n, const Net *net, const Train *t
             FN(scan)(L, n, &wk.w, &trials, 0, wk.u, wk.d, wk.z);
             FN(loss)(L, n, tr, &wk);
             memset(acc.w_in, 0, sizeof(double) * (wk.grad.decay - wk.grad.w_in));
-            FN(scan_back)(L, n, &wk.w, NULL, &trials, 0, &acc, wk.g, wk.gy, wk.gh, wk.gr);
+            FN(scan_back)(L, n, &wk.w, NULL, &trials, 0, &acc, wk.g, wk.gy, wk.gh, wk.gr, NULL, NULL);
             FN(adam)(tr, &wk, tr->step0 + (double)ep + 1.0);
         }
         for (int l = 0; l < L && g0 + l < E; l++) {
