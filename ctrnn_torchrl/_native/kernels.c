@@ -577,10 +577,10 @@ static void FN(rows_in_order)(const int64_t N, const int64_t *restrict order, co
         for (int64_t p = 0; p < P; p++) out[m * P + p] = (double)a[order[m] * P + p];
 }
 
-/* out[p][q] += sum over m < N, in order, of a[m][p] b[m][q] (a [N][P], b [N][Q]): one weight's gradient as
- * step_back sums it, step by step, each element the same terms in the same order (a and b are floats in double:
- * each product exact, the sum the only rounding, as there), but the sums held in registers through all the
- * steps, in blocks of 4 rows by 8 columns. */
+/* out[p][q] += sum over m < N, in order, of a[m][p] b[m][q] (a [N][P], b [N][Q], in double): one weight's
+ * gradient as step_back would sum it, step by step, each element's products and sums the same operations in the
+ * same order, but the sums held in registers through all the steps, in blocks of 4 rows by 8 columns, and the rest
+ * step by step. Defined once for both kernels. */
 #ifndef CONTRACT_ROWS
 #define CONTRACT_ROWS
 typedef double DVec4 __attribute__((vector_size(32), aligned(8)));
@@ -662,7 +662,7 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
     param_starts(n, L, at);
     FN(Grads) a, vectors;
     POINT(a, acc, at);
-    vectors = a; /* what step_back sums step by step: all but the three matrices, summed by FN(contract) */
+    vectors = a; /* what step_back sums step by step: all but the three matrices, summed by contract_rows */
     vectors.w_in = vectors.w_rec = vectors.w_out = NULL;
     for (int64_t e = 0; e < n->learners; e++) {
         const FN(Weights) w = FN(weights_of)(net, n, e), out = FN(weights_of)(&sc->grad, n, e);
