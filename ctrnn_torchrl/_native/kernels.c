@@ -535,11 +535,12 @@ INLINE void FN(scan)(const int L, const Shape *n, const FN(Weights) *w, const Sc
 
 /* BPTT of FN(scan) with the upstream gradients g_states, g_act (either may be NULL), each sequence from its last
  * step: the parameters' gradients add up in acc over the sequences in order, then over time; g_x and g_u0 (or
- * NULL) get the inputs' and u0's. g [S], gy [S], gh [H], gr [R] are scratch. With keep_gy and keep_gh ([.., S]
- * and [.., H] like saved_y and saved_h, or NULL), each step's gy and gh stay there, for contract_rows. */
+ * NULL) get the inputs' and u0's. g [S], gy [S], gh [H], gr [R] are scratch. With one lane, keep_gy and keep_gh
+ * (or NULL) get each step's gy and gh in double, a row [S] and [H] a step in the order the steps are taken, for
+ * contract_rows. */
 INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, const FN(Weights) *wt, const Scan *sc,
                           int64_t first, const FN(Grads) *acc, REAL *g, REAL *gy, REAL *gh, REAL *gr,
-                          REAL *keep_gy, REAL *keep_gh) {
+                          double *keep_gy, double *keep_gh) {
     const int64_t T = n->steps, I = n->inputs, H = n->hidden, S = n->units, R = n->recurrent;
     const REAL *x = sc->x, *act = sc->act, *g_states = sc->g_states, *g_act = sc->g_act;
     const REAL *sr = sc->saved_r, *sh = sc->saved_h, *sy = sc->saved_y, *sprev = sc->saved_prev;
@@ -560,8 +561,12 @@ INLINE void FN(scan_back)(const int L, const Shape *n, const FN(Weights) *w, con
                 V(g, s) = gs;
             }
             FN(step_back)(L, n, w, wt, x + i * I * L, sr + i * R * L, sh + i * H * L, sy + i * S * L,
-                          sprev ? sprev + i * S * L : NULL, g, keep_gy ? keep_gy + i * S * L : gy,
-                          keep_gh ? keep_gh + i * H * L : gh, gr, acc, g_x ? g_x + i * I * L : NULL);
+                          sprev ? sprev + i * S * L : NULL, g, gy, gh, gr, acc, g_x ? g_x + i * I * L : NULL);
+            if (keep_gy) { /* one lane */
+                for (int64_t s = 0; s < S; s++) keep_gy[s] = (double)gy[s];
+                for (int64_t j = 0; j < H; j++) keep_gh[j] = (double)gh[j];
+                keep_gy += S, keep_gh += H;
+            }
             if (sc->reset && sc->reset[i])
                 for (int64_t s = 0; s < S; s++) LANES V(g, s) = 0;
         }
@@ -640,8 +645,8 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
     int64_t size[N_PARAMS];
     param_sizes(n, size);
     const int64_t H = n->hidden, S = n->units, R = n->recurrent;
-    const int64_t B = n->trials, T = n->steps, I = n->inputs, all = n->learners * B * T;
-    REAL *g, *gy, *gh, *gr, *keep_gy, *keep_gh;
+    const int64_t B = n->trials, T = n->steps, I = n->inputs;
+    REAL *g, *gy, *gh, *gr;
     double *acc, *da, *dgh, *dgy, *dx;
     int64_t *order;
     FN(Weights) wt = {0};
@@ -653,7 +658,6 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
         gh = take(&arena, H, sizeof(REAL)), gr = take(&arena, R, sizeof(REAL));
         wt.w_out = take(&arena, H * S, sizeof(REAL)), wt.w_rec = take(&arena, R * H, sizeof(REAL));
         wt.w_in = take(&arena, I * H, sizeof(REAL));
-        keep_gy = take(&arena, all * S, sizeof(REAL)), keep_gh = take(&arena, all * H, sizeof(REAL));
         order = take(&arena, B * T, sizeof(int64_t));
         da = take(&arena, B * T * (H > R ? H : R), sizeof(double)), dgh = take(&arena, B * T * H, sizeof(double));
         dgy = take(&arena, B * T * S, sizeof(double)), dx = take(&arena, B * T * I, sizeof(double));
@@ -673,12 +677,11 @@ int FN(scan_backward)(const Shape *n, const Net *net, const Scan *sc) {
             for (int64_t j = 0; j < H; j++) wt.w_rec[j * R + k] = w.w_rec[k * H + j];
         for (int64_t c = 0; c < I; c++)
             for (int64_t j = 0; j < H; j++) wt.w_in[j * I + c] = w.w_in[c * H + j];
-        FN(scan_back)(L, n, &w, &wt, sc, e * B, &vectors, g, gy, gh, gr, keep_gy, keep_gh);
+        FN(scan_back)(L, n, &w, &wt, sc, e * B, &vectors, g, gy, gh, gr, dgy, dgh);
         int64_t N = 0; /* the steps in scan_back's order: the active sequences in order, each from its end */
         for (int64_t tb = e * B; tb < (e + 1) * B; tb++)
             if (!sc->active || sc->active[tb])
                 for (int64_t i = tb * T + T - 1; i >= tb * T; i--) order[N++] = i;
-        FN(rows_in_order)(N, order, keep_gy, S, dgy), FN(rows_in_order)(N, order, keep_gh, H, dgh);
         FN(rows_in_order)(N, order, sc->saved_h, H, da), contract_rows(N, da, H, dgy, S, a.w_out);
         FN(rows_in_order)(N, order, sc->saved_r, R, da), contract_rows(N, da, R, dgh, H, a.w_rec);
         FN(rows_in_order)(N, order, sc->x, I, dx), contract_rows(N, dx, I, dgh, H, a.w_in);
