@@ -12,6 +12,8 @@ OLDEST_PY := $(OLDEST)/bin/python
 OLDEST_STAMP := $(OLDEST)/.installed
 # the oldest torchrl / tensordict pyproject.toml admits (>=0.14)
 OLDEST_PINS := torchrl==0.14.1 tensordict==0.14.3
+# test processes (pytest-xdist), one per core of the 2-core machines this is run on; TEST_JOBS=0: one process
+TEST_JOBS ?= 2
 
 .PHONY: reproduce test test-oldest venv clean
 
@@ -40,7 +42,7 @@ $(VENV)/.installed-ray: $(STAMP) pyproject.toml
 
 # CTRNN_TORCHRL_REQUIRE_NATIVE=1: a failed build of the native kernels fails the suite (tests/conftest.py)
 test: $(VENV)/.installed-ray
-	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(PY) -m pytest
+	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(PY) -m pytest -n $(TEST_JOBS)
 
 $(OLDEST_STAMP): pyproject.toml ctrnn_torchrl/_version.py
 	test -x $(OLDEST_PY) || $(PYTHON) -m venv $(OLDEST)
@@ -52,7 +54,7 @@ $(OLDEST_STAMP): pyproject.toml ctrnn_torchrl/_version.py
 # the suite without its slow tests (tests/conftest.py names them), on the oldest pair
 test-oldest: $(OLDEST_STAMP)
 	$(OLDEST_PY) -c "import torch, torchrl, tensordict; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'tensordict', tensordict.__version__)"
-	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(OLDEST_PY) -m pytest -m "not slow"
+	CTRNN_TORCHRL_REQUIRE_NATIVE=1 $(OLDEST_PY) -m pytest -n $(TEST_JOBS) -m "not slow"
 
 clean:
 	rm -rf $(VENV) $(OLDEST) runs site
