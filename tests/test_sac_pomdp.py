@@ -12,7 +12,7 @@ from ctrnn_torchrl.analysis.animation import write_swingup_gif
 from ctrnn_torchrl.analysis.evaluation import evaluate_policy
 from ctrnn_torchrl.data import pad_slices
 from ctrnn_torchrl.modules import load_policy
-from ctrnn_torchrl.modules.cores import CTRNN_DEFAULTS
+from ctrnn_torchrl.modules.cores import CTRNN_DEFAULTS, core_parameters
 from ctrnn_torchrl.envs.pomdp import make_task_env
 from ctrnn_torchrl.objectives.recurrent_sac import RecurrentSACLoss, scan_core
 from ctrnn_torchrl.recipes import sac_pomdp as sac
@@ -441,6 +441,17 @@ def test_the_swingups_and_pendulums_ctrnn_centres_its_features_unless_set_otherw
     assert not ctrnn("--env-id", "MountainCarContinuous-v0")["centred"]  # elsewhere CTRNN_DEFAULTS'
     _, agent = build(["--env", "swingup", "--hidden", "8", "--head", "16"], "ctrnn")
     assert agent.actor_core.centred and agent.critic_core.centred and agent.spec["settings"]["centred"]
+
+
+def test_the_swingups_ctrnn_has_the_grus_parameters_at_80_units_unless_hidden_is_given():
+    p = parse(["--env", "swingup", "--core", "ctrnn", "gru", "lstm"])
+    assert (p.config.hidden, p.units) == (64, {"ctrnn": 80, "gru": 64, "lstm": 64})
+    assert parse(["--env", "swingup", "--core", "ctrnn", "--hidden", "64"]).units == {"ctrnn": 64}  # --hidden wins
+    assert parse(["--env-id", "Pendulum-v1", "--core", "ctrnn"]).units == {"ctrnn": 64}  # the swing-up's alone
+    # the two cores' parameters within 2% of the GRU's
+    n = {kind: core_parameters([a.actor_core, a.critic_core])
+         for kind in ("ctrnn", "gru") for a in [build(["--env", "swingup", "--head", "16"], kind)[1]]}
+    assert abs(n["ctrnn"] - n["gru"]) / n["gru"] < 0.02, n
 
 
 def test_several_swingups_at_once_replay_slices_that_never_cross_an_episode_or_an_env():

@@ -91,8 +91,10 @@ TASK_DEFAULTS = {
                   radians=True, explore_correlation=5.0, keep=True),
     "Pendulum-v1": dict(frames_per_batch=200, init_random_frames=2000, buffer=200_000, gamma=0.9, evals=10),
 }
-#: Per task, the CTRNN's settings there: centred, psi 8 (tuned on seeds apart from the reported ones).
-CORE_DEFAULTS = {SWINGUP: {"ctrnn": dict(centred=True, psi=8.0)}, "Pendulum-v1": {"ctrnn": dict(centred=True, psi=8.0)}}
+#: Per task, the CTRNN's settings there: centred, psi 8; on the swing-up 80 units, the GRU's parameters at 64 (each
+#: tuned on seeds apart from the reported ones: docs/sac_pomdp.md).
+CORE_DEFAULTS = {SWINGUP: {"ctrnn": dict(centred=True, psi=8.0, hidden=80)},
+                 "Pendulum-v1": {"ctrnn": dict(centred=True, psi=8.0)}}
 #: TorchRL >= 0.15's SliceSampler pads short slices itself (``output_layout="batch_time"``); on 0.14 pad_slices does.
 BATCH_TIME = "output_layout" in inspect.signature(SliceSampler.__init__).parameters
 
