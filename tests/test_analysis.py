@@ -83,3 +83,32 @@ def test_linear_r2_leaves_out_columns_that_add_no_direction():
     redundant = torch.cat([units, torch.ones(120, 1, dtype=torch.float64), 2 * units[:, :1] - units[:, 1:]], -1)
     assert linear_r2(redundant, speed) == pytest.approx(alone, abs=1e-12)
     assert math.isnan(linear_r2(units, torch.ones(120)))
+
+
+def test_pulse_retention_finds_a_slow_ctrnn_holding_a_cue_the_gru_and_the_mlp_lose():
+    from ctrnn_torchrl.analysis.memory import pulse_retention
+    from ctrnn_torchrl.modules.cores import make_core
+
+    torch.manual_seed(0)
+    slow = pulse_retention(make_core("ctrnn", 1, 16, prefix="a", settings={"tau": 50.0}), 51, scale=7.0)
+    torch.manual_seed(0)
+    gru = pulse_retention(make_core("gru", 1, 16, prefix="a"), 51, scale=7.0)
+    mlp = pulse_retention(make_core("mlp", 1, 16, prefix="a"), 51, scale=7.0)
+    assert slow.shape == gru.shape == (51,)
+    assert slow[0] > 0 and gru[0] > 0 and mlp[0] > 0  # every core sees the pulse itself
+    assert mlp[1:].abs().max() == 0  # no memory: nothing of it after step 0
+    assert slow[50] > 0.1 * slow[0]  # tau = 50: most of the trace still there 50 steps on
+    assert gru[50] < 1e-3 * gru[0]  # a GRU at its init has lost it
+    # the two pulses' runs swapped give the same distances
+    assert torch.equal(pulse_retention(make_core("mlp", 1, 16, prefix="a"), 3, scale=-1.0)[1:], torch.zeros(2))
+
+
+def test_pulse_retention_names_a_bad_length_and_a_missing_key():
+    from ctrnn_torchrl.analysis.memory import pulse_retention
+    from ctrnn_torchrl.modules.cores import make_core
+
+    core = make_core("gru", 1, 4, prefix="a")
+    with pytest.raises(ValueError, match="steps must be an int >= 1, got 0"):
+        pulse_retention(core, 0)
+    with pytest.raises(KeyError, match="the core wrote no .*b_embed"):
+        pulse_retention(core, 3, out_key="b_embed")
