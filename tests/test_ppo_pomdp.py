@@ -175,6 +175,19 @@ def test_the_task_tables_ctrnn_tau_and_set_over_it():
     assert not ctrnn("--env-id", "Pendulum-v1", "--set", "centred=False")["centred"]
 
 
+def test_the_long_cues_ctrnn_has_slow_units_and_psi_8_unless_the_flags_say_otherwise():
+    import numpy as np
+
+    # cue50's CTRNN (docs/suite.md): one tau a unit, 1.5 to 50 log-evenly, as --set 'tau_spread=[1.5,50]' gives
+    cue = parse(["--env", "cue50", "--hidden", "79"]).settings["ctrnn"]
+    given = parse(["--env", "cue50", "--hidden", "79", "--set", "tau_spread=[1.5,50]", "psi=8"]).settings["ctrnn"]
+    assert cue == given and cue["psi"] == 8.0 and len(cue["tau"]) == 79
+    assert np.allclose(cue["tau"], np.geomspace(1.5, 50, 79), rtol=1e-3)
+    assert parse(["--env", "cue10"]).settings["ctrnn"]["tau"] == 2.0  # the short cue keeps the defaults
+    plain = parse(["--env", "cue50", "--set", "tau=2", "psi=4"]).settings["ctrnn"]
+    assert (plain["tau"], plain["psi"]) == (2.0, 4.0)
+
+
 def test_mountaincars_ctrnn_has_its_own_units_and_centred_features_unless_the_flags_say_otherwise():
     # MountainCar's CTRNN: 46 units (the LSTM's parameters at 32) and centred features (docs/ppo_pomdp.md)
     p = parse(["--env-id", "MountainCarContinuous-v0", "--core", "ctrnn", "lstm"])

@@ -5,7 +5,8 @@ TensorDict module with the same keys) on two sequences that differ only at the f
 ``+scale`` and of ``-scale`` followed by zeros, as the cue tasks (:class:`~ctrnn_torchrl.envs.CueMemoryEnv`)
 show it, and returns the distance between its two feature sequences at every step. A core whose
 features no longer differ at step ``k`` has lost the cue there: no head on top of it can answer a
-question ``k`` steps after the cue, and no gradient through it can teach one to.
+question ``k`` steps after the cue until training changes the core (a GRU at its init loses a cue
+within 25 steps and can still learn to hold it for 50: ``docs/suite.md``).
 """
 from __future__ import annotations
 

@@ -102,6 +102,8 @@ CORE_DEFAULTS = {
     "CartPole-v1": {"ctrnn": dict(tau=lambda units: tau_spread(units, 1.5, 10.0))},  # one tau per unit, 1.5-10
     "MountainCarContinuous-v0": {"ctrnn": dict(centred=True, hidden=46)},  # 46 units: the LSTM's parameters at 32
     "FrozenLake-v1": {"ctrnn": dict(centred=True)},  # tuning seeds 5-9: every seed learns, 1 of 5 at the defaults
+    # one tau per unit, 1.5-50, and psi 8: tuning seeds 5-6 both learn the cue, 0 of 2 at the defaults
+    "cue50": {"ctrnn": dict(tau=lambda units: tau_spread(units, 1.5, 50.0), psi=8.0)},
 }
 
 
