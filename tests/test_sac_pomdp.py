@@ -112,7 +112,9 @@ def test_burn_in_steps_carry_no_gradient_into_the_losses(core):
 
 @pytest.mark.parametrize("core", ["ctrnn", "gru", "lstm"])
 def test_one_pass_over_a_slice_gives_the_burn_in_split_features(core):
-    # the loss's target runs each slice once (no gradient to keep out of the burn-in): the same numbers as the split
+    # the loss's target runs each slice once (no gradient to keep out of the burn-in): the same numbers as the split,
+    # up to rounding: the CTRNN's input drive is one matmul over every step of a call, which a CPU's BLAS may block
+    # differently for 10 steps than for 2 and 8 (bit for bit on AVX2 machines; 1 ulp on one step of 9 seen with AVX-512)
     _, loss, _ = _slices(core, burn_in=2, S=3, L=10)
     flat = torch.cat([_trials([10, 4, 10])[i] for i in [range(0, 10), range(10, 14), range(14, 24)]])
     for batch in (pad_slices(flat, 3, 10), _slices(core, burn_in=2, S=3, L=10)[2]):
@@ -120,7 +122,8 @@ def test_one_pass_over_a_slice_gives_the_burn_in_split_features(core):
         with torch.no_grad():
             split, whole = scan_core(loss.critic_core, seq, 2), scan_core(loss.critic_core, seq)
         assert split.shape[1] == whole.shape[1] - 2 == 9
-        assert torch.equal(whole[:, 2:], split)
+        torch.testing.assert_close(whole[:, 2:], split, rtol=1e-6, atol=1e-6)
+        assert not torch.allclose(whole[:, :9], split, rtol=1e-3, atol=1e-3)  # the burn-in's steps are not the split's
 
 
 @pytest.mark.parametrize("core", ["ctrnn", "gru"])
