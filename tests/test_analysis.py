@@ -97,9 +97,9 @@ def test_pulse_retention_finds_a_slow_ctrnn_holding_a_cue_the_gru_and_the_mlp_lo
     assert slow.shape == gru.shape == (51,)
     assert slow[0] > 0 and gru[0] > 0 and mlp[0] > 0  # every core sees the pulse itself
     assert mlp[1:].abs().max() == 0  # no memory: nothing of it after step 0
-    assert slow[50] > 0.1 * slow[0]  # tau = 50: most of the trace still there 50 steps on
+    assert slow[50] > 0.1 * slow[0]  # tau = 50: a tenth of the trace or more still there 50 steps on
     assert gru[50] < 1e-3 * gru[0]  # a GRU at its init has lost it
-    # the two pulses' runs swapped give the same distances
+    # a negative scale is the same pair of runs, swapped: the same distances
     assert torch.equal(pulse_retention(make_core("mlp", 1, 16, prefix="a"), 3, scale=-1.0)[1:], torch.zeros(2))
 
 
