@@ -182,6 +182,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     seeds = parse_seeds(args.seeds)
+    try:  # the report's aggregation: checked before any cell runs, not after hours of them
+        import rliable  # noqa: F401
+    except ImportError as err:
+        print(f"pomdp_suite: error: the suite's report needs rliable ({err}): pip install \"ctrnn-torchrl[suite]\"",
+              file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     out = args.out
     lock = FolderLock(out, "suite.lock")

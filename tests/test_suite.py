@@ -202,6 +202,21 @@ def test_the_suite_runs_its_cells_as_processes_at_once_and_one_suite_a_folder(tm
     assert "in use by another process" in capsys.readouterr().err
 
 
+def test_the_suite_without_rliable_stops_before_any_cell_runs(tmp_path, monkeypatch, capsys):
+    """The report's aggregation needs the extra: said at once, exit 2, nothing run or written."""
+    import sys
+
+    pomdp_suite = benchmark("pomdp_suite")
+    monkeypatch.setitem(sys.modules, "rliable", None)  # import rliable now raises ImportError
+    out = tmp_path / "suite"
+    tiny = ["--num-envs", "2", "--steps", "100", "--batch-size", "100", "--seq-len", "50", "--epochs", "1",
+            "--evals", "1", "--eval-episodes", "2", "--head", "8"]
+    assert pomdp_suite.main(["--tasks", "cue10", "--cores", "mlp", "--seeds", "0", "--frames", "200",
+                             "--out", str(out), "--extra", *tiny]) == 2
+    assert 'pip install "ctrnn-torchrl[suite]"' in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_quick_fills_in_what_is_not_given_and_a_given_flag_wins():
     """``--quick``: its tasks, seeds, frames, the four built-in cores and two cells at once; any flag given wins."""
     pomdp_suite = benchmark("pomdp_suite")
