@@ -170,6 +170,23 @@ def test_bad_commands_are_one_line_before_any_folder(tmp_path, capsys, script, a
     assert message in err[-1] and not (tmp_path / "new").exists()
 
 
+@pytest.mark.parametrize("script", ["ppo_pomdp", "sac_pomdp", "gym_pomdp"])
+def test_a_task_whose_package_is_missing_is_one_line_naming_the_id(tmp_path, capsys, monkeypatch, script):
+    """LunarLander without Box2D: gymnasium's ``DependencyNotInstalled`` and its 40-line traceback, before."""
+    import importlib
+
+    for name in [m for m in sys.modules if m == "Box2D" or m.startswith(("Box2D.", "gymnasium.envs.box2d"))]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "Box2D", None)  # import Box2D now raises ImportError
+    with pytest.raises(SystemExit) as exit_:
+        importlib.import_module(f"ctrnn_torchrl.recipes.{script}").main(
+            ["--env-id", "LunarLanderContinuous-v3", "--out", str(tmp_path / "new")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "--env-id" in err[-1] and "'LunarLanderContinuous-v3' needs a package that is not installed" in err[-1]
+    assert "box2d" in err[-1] and "Traceback" not in "".join(err) and not (tmp_path / "new").exists()
+
+
 SHARED = ["--seed", "3", "--out", "OUT", "--threads", "1", "--device", "cpu", "--logger", "csv", "--no-progress",
           "--checkpoint-every", "5"]
 

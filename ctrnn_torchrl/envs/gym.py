@@ -32,7 +32,8 @@ EPISODE_LIMITS = {"Blackjack-v1": 20}
 def gym_spec(env_id: str):
     """The Gymnasium ``EnvSpec`` of ``env_id``, importing ``module`` first for a ``"module:EnvId"`` id.
 
-    Raises ``ValueError`` naming the id if the module cannot be imported or the id is not registered.
+    Raises ``ValueError`` naming the id if the module cannot be imported, the id is not registered or its
+    environment needs a package that is not installed (Box2D for ``LunarLanderContinuous-v3``).
 
     Examples:
         >>> gym_spec("gymnasium.envs.classic_control:CartPole-v1").max_episode_steps
@@ -51,9 +52,16 @@ def gym_spec(env_id: str):
         except ImportError as err:
             raise ValueError(f"env_id {env_id!r}: cannot import module {module!r} ({err}).") from None
     try:
-        return gymnasium.spec(name)
+        spec = gymnasium.spec(name)
     except gymnasium.error.Error as err:
         raise ValueError(f"env_id {env_id!r}: not a registered Gymnasium id ({err}).") from None
+    if isinstance(spec.entry_point, str):  # its module imported now: a package it needs missing is said here
+        try:
+            gymnasium.envs.registration.load_env_creator(spec.entry_point)
+        except (ImportError, gymnasium.error.DependencyNotInstalled) as err:
+            raise ValueError(f"env_id {env_id!r} needs a package that is not installed: "
+                             f"{' '.join(str(err).split())}") from None
+    return spec
 
 
 def check_hide(env_id: str, hide: Sequence[int]) -> list[int]:
