@@ -113,6 +113,11 @@ def test_another_setting_or_logger_is_refused_in_one_line_and_changes_nothing(tm
     assert len(err) == 1 and "lr: checkpoint 0.001, command 0.01" in err[0]
     assert main([*args, "--logger", "tensorboard"]) == 2
     assert "logger: checkpoint 'csv', command 'tensorboard'" in capsys.readouterr().err
+    from ctrnn_torchrl.recipes.sac_pomdp import main as sac_main
+
+    assert sac_main(["--env-id", "Pendulum-v1", "--core", "gru", "--hidden", "8", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # another agent's run: said so, not as 20 settings' diff
+    assert len(err) == 1 and "holds a ppo run (ctrnn-ppo), not a sac one" in err[0] and "version" not in err[0]
     after = {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file() and p.name != "run.lock"}
     assert after == before
 
