@@ -40,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from ctrnn_torchrl.agents import plan  # noqa: E402
-from ctrnn_torchrl.analysis.aggregate import aggregate, normalise, plot_profiles, plot_task_bars  # noqa: E402
+from ctrnn_torchrl.analysis.aggregate import (  # noqa: E402
+    aggregate, normalise, plot_profiles, plot_task_bars, require_rliable)
 from ctrnn_torchrl.lifecycle import FolderInUse, FolderLock, catch_stop_signals, read_json, write_json  # noqa: E402
 from ctrnn_torchrl.lifecycle.cli import parse_seeds  # noqa: E402
 from ctrnn_torchrl.modules.cores import core_names, core_parameters, get_core, make_core, units_for_budget  # noqa: E402
@@ -183,10 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     seeds = parse_seeds(args.seeds)
     try:  # the report's aggregation: checked before any cell runs, not after hours of them
-        import rliable  # noqa: F401
+        require_rliable()
     except ImportError as err:
-        print(f"pomdp_suite: error: the suite's report needs rliable ({err}): pip install \"ctrnn-torchrl[suite]\"",
-              file=sys.stderr)
+        print(f"pomdp_suite: error: {err}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
     out = args.out

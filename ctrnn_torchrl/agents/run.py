@@ -149,11 +149,10 @@ class AgentRun:
             found = state.get("format") if isinstance(state, dict) else type(state).__name__
             raise CheckpointError(f"{self.checkpoint}: not an agent run's checkpoint of this version (format "
                                   f"{found!r}, expected {RUN_FORMAT!r}); {advice}.")
-        saved = state["spec"].get("agent")
-        if saved != self.spec.get("agent"):  # another agent's run: its settings are another dataclass's, not a diff
-            raise RunMismatch(f"{self.checkpoint} holds a {saved} run (ctrnn-{saved}), not a {self.spec.get('agent')} "
-                              f"one: give ctrnn-{self.spec.get('agent')} another --out, or resume it with "
-                              f"ctrnn-{saved}.")
+        saved, mine = state["spec"].get("agent"), self.spec["agent"]
+        if saved != mine:  # another agent's run: its settings are another dataclass's, not a diff of this one's
+            raise RunMismatch(f"{self.checkpoint} holds a {saved} run (ctrnn-{saved}), not a {mine} one: give "
+                              f"ctrnn-{mine} another --out, or resume it with ctrnn-{saved}.")
         diff = differences(state["spec"], self.spec, top=("task", "core", "settings", "units", "seed"))
         if state.get("logger_type") != self.logger_type:
             diff.append(f"logger: checkpoint {state.get('logger_type')!r}, command {self.logger_type!r}")

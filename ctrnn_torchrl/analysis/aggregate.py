@@ -26,7 +26,8 @@ import numpy as np
 __all__ = ["aggregate", "iqm", "normalise", "performance_profiles", "plot_profiles", "plot_task_bars"]
 
 
-def _rliable():
+def require_rliable():
+    """rliable's ``library`` and ``metrics`` modules; an ``ImportError`` saying how to install them if absent."""
     try:
         from rliable import library, metrics
     except ImportError as err:  # pragma: no cover - the extra not installed
@@ -49,7 +50,7 @@ def normalise(returns, random: float, reference: float) -> np.ndarray:
 
 def iqm(scores) -> float:
     """The interquartile mean of all of ``scores`` (runs x tasks, pooled): rliable's ``aggregate_iqm``."""
-    _, metrics = _rliable()
+    _, metrics = require_rliable()
     return float(metrics.aggregate_iqm(np.asarray(scores, dtype=np.float64)))
 
 
@@ -67,7 +68,7 @@ def aggregate(scores: Mapping[str, np.ndarray], *, reps: int = 2000, confidence:
         >>> out["flat"]["iqm"], out["flat"]["low"], out["flat"]["high"]
         (0.5, 0.5, 0.5)
     """
-    library, metrics = _rliable()
+    library, metrics = require_rliable()
     scores = {k: np.asarray(v, dtype=np.float64) for k, v in scores.items()}
     state = np.random.get_state()  # rliable's bootstrap draws from NumPy's global generator
     np.random.seed(seed)
@@ -83,7 +84,7 @@ def aggregate(scores: Mapping[str, np.ndarray], *, reps: int = 2000, confidence:
 def performance_profiles(scores: Mapping[str, np.ndarray], taus: Sequence[float], *, reps: int = 2000,
                          seed: int = 0) -> tuple[dict, dict]:
     """rliable's score distributions: per core the fraction of runs scoring above each ``tau``, and its intervals."""
-    library, _ = _rliable()
+    library, _ = require_rliable()
     state = np.random.get_state()
     np.random.seed(seed)
     try:
